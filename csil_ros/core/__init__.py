@@ -1,0 +1,1 @@
+"""The CSIL algorithm core: pure PyTorch, no ROS imports (a test enforces it)."""

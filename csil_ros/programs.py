@@ -1,0 +1,16 @@
+"""The one table of programs: `ros2 run csil_ros <executable>` and `csil-ros <subcommand>`.
+
+setup.py reads this file with runpy (it imports nothing), so the console scripts that colcon
+installs into lib/csil_ros and the subcommands of the pip-facing `csil-ros` command cannot drift.
+Only programs that really run are listed.
+"""
+
+# executable name -> (csil-ros subcommand, 'module:function', one-line help)
+PROGRAMS = {
+    'reference_loop': (
+        'reference', 'csil_ros.reference.loop:main',
+        'single-process CSIL/BC/SQIL training on a MuJoCo task, no ROS transport'),
+    'bench': (
+        'bench', 'csil_ros.bench.cli:main',
+        'benchmarks (learner, ...), JSON as the last line with --json'),
+}
