@@ -1,0 +1,35 @@
+"""Phase 1: faithful behavioural cloning of the demonstrations (csil-implementation.md)."""
+
+import torch
+from tqdm import tqdm
+
+from csil_ros.core import losses
+from csil_ros.core.config import BCConfig
+from csil_ros.core.replay import DemonstrationReplay
+
+
+def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConfig,
+             generator: torch.Generator, steps: int = None, progress: bool = True,
+             on_metrics=None, log_every: int = 500) -> dict:
+    """Train policy in place with Adam on the faithful BC loss; return the last metrics.
+
+    on_metrics(step, metrics) is called every log_every steps with float metrics.
+    """
+    steps = config.steps if steps is None else steps
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    last = {}
+    bar = tqdm(range(steps), desc='BC pretraining', disable=not progress, unit='step',
+               mininterval=1.0)
+    for step in bar:
+        batch = demos.sample(config.batch_size, generator)
+        loc, cut = policy.faithful(batch.observation)
+        loss, metrics = losses.faithful_bc_loss(loc, cut, batch.action)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % log_every == 0 or step == steps - 1:
+            last = {k: float(v) for k, v in metrics.items()}
+            bar.set_postfix(mse=f'{last["bc_mse"]:.4f}', nll=f'{last["bc_nll"]:.3f}')
+            if on_metrics is not None:
+                on_metrics(step, last)
+    return last

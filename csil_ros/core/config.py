@@ -1,0 +1,162 @@
+"""Typed configuration of the CSIL core, one dataclass per concern.
+
+Defaults are the authors' constants (csil-implementation.md, read from google-deepmind/csil at
+f23a89b); a field that deviates says so.
+"""
+
+from dataclasses import asdict, dataclass, field
+import math
+
+# Variance floor of the HetStat policy and the reward bound it implies (sil/config.py).
+MIN_VAR = 1e-5
+MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
+
+POLICY_KINDS = ('hetstat', 'mlp')
+STATIONARY_ACTIVATIONS = ('triangle', 'sin_cos', 'periodic_relu')
+METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture of a tanh-Gaussian policy (everything needed to rebuild it from weights)."""
+
+    kind: str = 'hetstat'  # 'hetstat' (stationary, CSIL) or 'mlp' (SAC's heteroscedastic MLP)
+    hidden_sizes: tuple = (256, 256)  # torso widths, ELU after each (sil/networks.py)
+    bottleneck: int = 12  # HetStat torso output, ELU-activated too
+    num_features: int = 256  # HetStat stationary features (two phases of num_features / 2)
+    activation: str = 'triangle'  # periodic activation of the stationary features
+    log_lengthscale_init: float = -5.0  # HetStat input scaling exp(-5), trainable
+    prior_variance: float = 0.75  # pre-tanh variance ceiling, ~ uniform prior after tanh
+    mlp_log_std_min: float = -5.0  # MLP policy log-std range (Acme's ClampedScaleNormalTanh)
+    mlp_log_std_max: float = 0.0
+
+    def __post_init__(self):
+        """Validate the fields."""
+        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
+        if self.kind not in POLICY_KINDS:
+            raise ValueError(f'policy kind must be one of {POLICY_KINDS}, got {self.kind!r}')
+        if self.activation not in STATIONARY_ACTIVATIONS:
+            raise ValueError(
+                f'activation must be one of {STATIONARY_ACTIVATIONS}, got {self.activation!r}')
+        if self.num_features < 2 or self.num_features % 2:
+            raise ValueError(f'num_features must be even and >= 2, got {self.num_features}')
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1 or self.bottleneck < 1:
+            raise ValueError('hidden_sizes and bottleneck must be positive')
+        if self.prior_variance <= 0.0:
+            raise ValueError(f'prior_variance must be > 0, got {self.prior_variance}')
+        if self.mlp_log_std_min >= self.mlp_log_std_max:
+            raise ValueError('mlp_log_std_min must be < mlp_log_std_max')
+
+    def to_dict(self) -> dict:
+        """Return a JSON-ready dict."""
+        d = asdict(self)
+        d['hidden_sizes'] = list(self.hidden_sizes)
+        return d
+
+
+@dataclass
+class CriticConfig:
+    """Critic network: Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) on [s, a]."""
+
+    hidden_size: int = 256  # both hidden layers (sil/networks.py critic)
+    num_critics: int = 1  # 1 in the reference; 2 gives a twin critic reduced with min
+
+
+@dataclass
+class BCConfig:
+    """Phase 1: faithful behavioural cloning on the demonstrations."""
+
+    steps: int = 25_000  # reference: 25k Adam steps
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+
+
+@dataclass
+class CriticPretrainConfig:
+    """Phase 2: SARSA critic pretraining on the demonstrations with the coherent reward."""
+
+    steps: int = 5_000
+    batch_size: int = 256
+    learning_rate: float = 1e-4
+
+
+@dataclass
+class FinetuneConfig:
+    """Phase 3: online soft actor-critic updates (CSIL, SQIL or SAC, chosen by method)."""
+
+    discount: float = 0.99
+    tau: float = 0.005  # Polyak rate of the target critic
+    beta: float = 0.01  # KL-to-BC weight; CSIL needs beta < alpha = 1/d
+    actor_learning_rate: float = 3e-4
+    critic_learning_rate: float = 3e-4
+    reward_learning_rate: float = 1e-3  # plain SGD on the reward model (reference)
+    jacobian_penalty: float = 1.0  # weight of sqrt(mean ||dQ/da||^2) on demo pairs
+    refine_reward: bool = True  # CSIL's online reward refinement
+    online_log_ratio_floor: float = -5.0  # clip in the KL estimator exp(-max(r, -5)) - 1 + r
+    # SQIL / SAC temperature, tuned to a target entropy of -d (SAC's default); CSIL uses beta.
+    entropy_init: float = 0.1
+    entropy_learning_rate: float = 3e-4
+
+
+@dataclass
+class ReplayConfig:
+    """Replay sizes and the per-update mix of demonstration and online transitions."""
+
+    online_capacity: int = 1_000_000  # FIFO ring buffer
+    online_batch_size: int = 256
+    demo_batch_size: int = 256
+    min_online_transitions: int = 10_000  # learning starts after this many (BC collects them)
+
+
+@dataclass
+class LearnerConfig:
+    """Everything a learner needs, with the method that selects reward and regulariser."""
+
+    method: str = 'csil'
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+    critic_pretrain: CriticPretrainConfig = field(default_factory=CriticPretrainConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    seed: int = 0
+    device: str = 'cpu'  # 'cpu', 'cuda' or 'cuda:N'; CUDA only when asked for
+    torch_threads: int = 0  # 0 leaves torch's default
+
+    def __post_init__(self):
+        """Validate the method and apply what it implies."""
+        if self.method not in METHODS:
+            raise ValueError(f'method must be one of {METHODS}, got {self.method!r}')
+        if self.method == 'csil_mlp':
+            self.policy.kind = 'mlp'
+        if self.method == 'csil_no_refine':
+            self.finetune.refine_reward = False
+
+
+def method_uses_coherent_reward(method: str) -> bool:
+    """Return whether the method's reward is CSIL's alpha log-ratio."""
+    return method in ('csil', 'csil_mlp', 'csil_no_refine')
+
+
+def learner_config_from_dict(values: dict) -> LearnerConfig:
+    """Build a LearnerConfig from nested plain dicts (YAML), naming unknown keys."""
+    sections = {
+        'policy': PolicyConfig, 'critic': CriticConfig, 'bc': BCConfig,
+        'critic_pretrain': CriticPretrainConfig, 'finetune': FinetuneConfig,
+        'replay': ReplayConfig,
+    }
+    kwargs = {}
+    for key, value in (values or {}).items():
+        if key in sections:
+            cls = sections[key]
+            known = set(cls.__dataclass_fields__)
+            unknown = sorted(set(value or {}) - known)
+            if unknown:
+                raise ValueError(f'unknown keys in learner.{key}: {unknown}; known: {sorted(known)}')
+            kwargs[key] = cls(**(value or {}))
+        elif key in LearnerConfig.__dataclass_fields__:
+            kwargs[key] = value
+        else:
+            raise ValueError(
+                f'unknown learner key {key!r}; known: {sorted(LearnerConfig.__dataclass_fields__)}')
+    return LearnerConfig(**kwargs)

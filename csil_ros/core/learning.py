@@ -1,0 +1,217 @@
+"""The learner: networks, optimisers and counters of one run; phases are explicit calls.
+
+    learner = Learner(obs_dim, action_dim, config, demos)   # builds, does not train
+    learner.pretrain_policy()                               # Phase 1 (BC), or load_policy()
+    learner.start_finetuning()                              # actor, reward model, frozen pi_BC
+    learner.pretrain_critic()                               # Phase 2 (SARSA)
+    metrics = learner.update()                              # Phase 3, once per env step
+"""
+
+import copy
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from csil_ros.core import bc, updates
+from csil_ros.core.config import LearnerConfig, MAX_REWARD, method_uses_coherent_reward
+from csil_ros.core.critics import Critic
+from csil_ros.core.data import DemonstrationSet
+from csil_ros.core.policies import build_policy
+from csil_ros.core.replay import DemonstrationReplay, OnlineReplay
+from csil_ros.core.runtime import resolve_device, set_torch_threads
+from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes
+from csil_ros.core.spaces import (check_refinement_temperature, coherent_alpha,
+                                  uniform_prior_log_prob)
+
+
+def metrics_to_floats(metrics: dict) -> dict:
+    """Convert detached metric tensors to floats (synchronises a GPU, so call it sparingly)."""
+    return {k: float(v) for k, v in metrics.items()}
+
+
+class Learner:
+    """CSIL (and its BC, SQIL, SAC relatives) for one observation and action size."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: LearnerConfig,
+                 demos: DemonstrationSet = None):
+        self.config, self.obs_dim, self.action_dim = config, obs_dim, action_dim
+        set_torch_threads(config.torch_threads)
+        self.device = resolve_device(config.device)
+        self.coherent = method_uses_coherent_reward(config.method)
+        if config.method != 'sac' and demos is None:
+            raise ValueError(f'method {config.method!r} needs demonstrations')
+        if demos is not None and (demos.obs_dim, demos.action_dim) != (obs_dim, action_dim):
+            raise ValueError(f'demonstrations have sizes ({demos.obs_dim}, {demos.action_dim}), '
+                             f'the learner ({obs_dim}, {action_dim})')
+        alpha = coherent_alpha(action_dim)
+        ft = config.finetune
+        if self.coherent:
+            check_refinement_temperature(ft.beta, alpha)
+        self.settings = updates.UpdateSettings(
+            method=config.method, alpha=alpha, prior_log_prob=uniform_prior_log_prob(action_dim),
+            beta=ft.beta, gamma=ft.discount, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
+            refine_reward=ft.refine_reward, log_ratio_floor=ft.online_log_ratio_floor,
+            max_value=MAX_REWARD / (1.0 - ft.discount), target_entropy=-float(action_dim))
+
+        torch.manual_seed(config.seed)  # network initialisation
+        self.generator = torch.Generator(device=self.device).manual_seed(config.seed + 1)
+        self.index_generator = torch.Generator().manual_seed(config.seed + 2)
+        actor = build_policy(obs_dim, action_dim, config.policy).to(self.device)
+        critic = Critic(obs_dim, action_dim, config.critic).to(self.device)
+        if demos is not None:
+            mean, std = demos.observation_statistics()
+            actor.normalizer.set_statistics(mean, std)
+            critic.normalizer.set_statistics(mean, std)
+        self.nets = updates.Networks(actor=actor, critic=critic,
+                                     target_critic=self._frozen_copy(critic))
+        if not self.coherent and config.method in ('sqil', 'sac'):
+            self.nets.log_temperature = torch.tensor(
+                float(np.log(ft.entropy_init)), device=self.device, requires_grad=True)
+        self.opts = self._finetune_optimizers()
+        self.demo_replay = DemonstrationReplay(demos, self.device) if demos is not None else None
+        self.online_replay = OnlineReplay(obs_dim, action_dim, config.replay.online_capacity,
+                                          self.device)
+        self.counters = {'bc_steps': 0, 'critic_pretrain_steps': 0, 'updates': 0}
+
+    @staticmethod
+    def _frozen_copy(module: torch.nn.Module) -> torch.nn.Module:
+        frozen = copy.deepcopy(module)
+        for p in frozen.parameters():
+            p.requires_grad_(False)
+        return frozen
+
+    def _finetune_optimizers(self) -> updates.Optimizers:
+        ft = self.config.finetune
+        opts = updates.Optimizers(
+            actor=torch.optim.Adam(self.nets.actor.parameters(), lr=ft.actor_learning_rate),
+            critic=torch.optim.Adam(self.nets.critic.parameters(), lr=ft.critic_learning_rate))
+        if self.nets.reward_model is not None and ft.refine_reward:
+            opts.reward = torch.optim.SGD(self.nets.reward_model.parameters(),
+                                          lr=ft.reward_learning_rate)
+        if self.nets.log_temperature is not None:
+            opts.temperature = torch.optim.Adam([self.nets.log_temperature],
+                                                lr=ft.entropy_learning_rate)
+        return opts
+
+    @property
+    def policy(self) -> torch.nn.Module:
+        """Return the actor, the policy that is deployed."""
+        return self.nets.actor
+
+    def pretrain_policy(self, steps: int = None, progress: bool = True, on_metrics=None) -> dict:
+        """Phase 1: faithful BC of the actor on the demonstrations."""
+        steps = self.config.bc.steps if steps is None else steps
+        metrics = bc.train_bc(self.nets.actor, self.demo_replay, self.config.bc,
+                              self.index_generator, steps, progress, on_metrics)
+        self.counters['bc_steps'] += steps
+        return metrics
+
+    def load_policy(self, data: bytes) -> None:
+        """Use a pretrained policy (serialised bytes) as the actor instead of Phase 1."""
+        expected = {'obs_dim': self.obs_dim, 'action_dim': self.action_dim,
+                    'policy': self.config.policy.to_dict()}
+        policy, _ = policy_from_bytes(data, expected_architecture=expected)
+        self.nets.actor.load_state_dict(policy.state_dict())
+
+    def start_finetuning(self) -> None:
+        """Copy the BC actor into the reward model and the frozen reference pi_BC."""
+        if self.coherent:
+            self.nets.reward_model = copy.deepcopy(self.nets.actor)
+            self.nets.reference = self._frozen_copy(self.nets.actor)
+        self.opts = self._finetune_optimizers()
+
+    def pretrain_critic(self, steps: int = None, progress: bool = True, on_metrics=None,
+                        log_every: int = 500) -> dict:
+        """Phase 2: SARSA critic pretraining on demonstrations (coherent methods only)."""
+        if self.nets.reference is None:
+            raise RuntimeError('call start_finetuning() before pretrain_critic()')
+        cfg = self.config.critic_pretrain
+        steps = cfg.steps if steps is None else steps
+        optimizer = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.learning_rate)
+        last = {}
+        bar = tqdm(range(steps), desc='critic pretraining', disable=not progress, unit='step',
+                   mininterval=1.0)
+        for step in bar:
+            batch = self.demo_replay.sample(cfg.batch_size, self.index_generator)
+            metrics = updates.critic_pretrain_step(self.nets, optimizer, batch, self.settings,
+                                                   self.generator)
+            if step % log_every == 0 or step == steps - 1:
+                last = metrics_to_floats(metrics)
+                bar.set_postfix(bellman=f'{last["sq_bellman_error"]:.4f}')
+                if on_metrics is not None:
+                    on_metrics(step, last)
+        self.counters['critic_pretrain_steps'] += steps
+        return last
+
+    def ready_to_update(self) -> bool:
+        """Return whether the online buffer holds enough transitions to start Phase 3."""
+        return len(self.online_replay) >= max(1, self.config.replay.min_online_transitions)
+
+    def update(self) -> dict:
+        """Phase 3: one update on a fresh mixed minibatch; returns detached metrics."""
+        if self.config.method == 'bc':
+            raise RuntimeError('method bc does not finetune')
+        if self.coherent and self.nets.reference is None:
+            raise RuntimeError('call start_finetuning() before update()')
+        rc = self.config.replay
+        online = self.online_replay.sample(rc.online_batch_size, self.index_generator)
+        demo = None
+        if self.demo_replay is not None and self.config.method != 'sac':
+            demo = self.demo_replay.sample(rc.demo_batch_size, self.index_generator)
+        metrics = updates.finetune_step(self.nets, self.opts, demo, online, self.settings,
+                                        self.generator)
+        self.counters['updates'] += 1
+        if not torch.isfinite(metrics['critic_loss'] + metrics['actor_loss']):
+            raise FloatingPointError(
+                f'update {self.counters["updates"]} diverged (non-finite loss): '
+                f'{metrics_to_floats(metrics)}')
+        return metrics
+
+    @torch.no_grad()
+    def act(self, observation, deterministic: bool = False) -> np.ndarray:
+        """Return an action in [-1, 1] for one observation (or a batch)."""
+        obs = torch.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device)
+        dist = self.nets.actor(obs)
+        action = dist.mode() if deterministic else dist.rsample(self.generator)
+        return action.cpu().numpy()
+
+    def export_policy(self, version: int) -> bytes:
+        """Serialise the actor with a version and the update count as its step."""
+        return policy_to_bytes(self.nets.actor, version, self.counters['updates'])
+
+    def state_dict(self, include_replay: bool = False) -> dict:
+        """Return everything needed to resume: networks, optimisers, counters, RNG states."""
+        nets = {name: getattr(self.nets, name).state_dict()
+                for name in ('actor', 'critic', 'target_critic', 'reward_model', 'reference')
+                if getattr(self.nets, name) is not None}
+        opts = {name: getattr(self.opts, name).state_dict()
+                for name in ('actor', 'critic', 'reward', 'temperature')
+                if getattr(self.opts, name) is not None}
+        state = {'networks': nets, 'optimizers': opts, 'counters': dict(self.counters),
+                 'generator': self.generator.get_state(),
+                 'index_generator': self.index_generator.get_state()}
+        if self.nets.log_temperature is not None:
+            state['log_temperature'] = self.nets.log_temperature.detach().clone()
+        if include_replay:
+            state['online_replay'] = self.online_replay.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a state written by state_dict (same config and sizes)."""
+        nets = state['networks']
+        if 'reference' in nets and self.nets.reference is None:
+            self.start_finetuning()
+        for name, values in nets.items():
+            getattr(self.nets, name).load_state_dict(values)
+        if 'log_temperature' in state:
+            with torch.no_grad():
+                self.nets.log_temperature.copy_(state['log_temperature'])
+        self.opts = self._finetune_optimizers()
+        for name, values in state['optimizers'].items():
+            getattr(self.opts, name).load_state_dict(values)
+        self.counters = dict(state['counters'])
+        self.generator.set_state(state['generator'])
+        self.index_generator.set_state(state['index_generator'])
+        if 'online_replay' in state:
+            self.online_replay.load_state_dict(state['online_replay'])

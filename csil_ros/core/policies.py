@@ -1,0 +1,171 @@
+"""Policies: the stationary HetStat tanh-Gaussian of CSIL and SAC's heteroscedastic MLP.
+
+A policy is a model, not an algorithm: the same class serves as the actor being finetuned, the
+reward model and the frozen BC reference. Both map observations to a TanhGaussian.
+"""
+
+import math
+
+import torch
+from torch import nn
+
+from csil_ros.core.config import MIN_VAR, PolicyConfig
+from csil_ros.core.distributions import TanhGaussian
+from csil_ros.core.normalization import ObservationNormalizer
+
+_PI = math.pi
+_QUARTER_PI = math.pi / 4.0
+
+
+def _triangle(x: torch.Tensor) -> torch.Tensor:
+    # tri(x) = (x - pi z)(-1)^z with z = floor(x/pi + 1/2) (sil/networks.py).
+    z = torch.floor(x / _PI + 0.5)
+    sign = 1.0 - 2.0 * torch.remainder(z, 2.0)
+    return (x - _PI * z) * sign
+
+
+def triangle_activation(x: torch.Tensor) -> torch.Tensor:
+    """Return the triangle wave scaled by pi / (2 sqrt 2) to match sin's second moment."""
+    return 1.1107207345 * _triangle(x)
+
+
+def periodic_relu_activation(x: torch.Tensor) -> torch.Tensor:
+    """Return the periodic ReLU (pi/4)(tri(x) + tri(x + pi/2)) of Meronen et al."""
+    return (_triangle(x) + _triangle(x + 0.5 * _PI)) * _QUARTER_PI
+
+
+def sin_cos_activation(x: torch.Tensor) -> torch.Tensor:
+    """Return sin(x) + cos(x): with the +-pi/4 phases, exact random Fourier features."""
+    return torch.sin(x) + torch.cos(x)
+
+
+ACTIVATIONS = {
+    'triangle': triangle_activation,
+    'sin_cos': sin_cos_activation,
+    'periodic_relu': periodic_relu_activation,
+}
+
+
+def _mlp(in_dim: int, sizes) -> nn.Sequential:
+    """ELU after every layer, orthogonal weights, zero biases (Acme's MLP, activate_final)."""
+    layers = []
+    for size in sizes:
+        linear = nn.Linear(in_dim, size)
+        nn.init.orthogonal_(linear.weight)
+        nn.init.zeros_(linear.bias)
+        layers += [linear, nn.ELU()]
+        in_dim = size
+    return nn.Sequential(*layers)
+
+
+class HetStatPolicy(nn.Module):
+    """Stationary heteroscedastic tanh-Gaussian (seed Eq. 4; Watson et al. 2023).
+
+    Mean and variance are linear and quadratic forms of stationary periodic features, both zero
+    or prior-valued at initialisation and away from the data, so the policy returns to the
+    prior out of distribution (seed Definition 1, Figure 2).
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, config: PolicyConfig):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.config = obs_dim, action_dim, config
+        self.normalizer = ObservationNormalizer(obs_dim)
+        self.torso = _mlp(obs_dim, tuple(config.hidden_sizes) + (config.bottleneck,))
+        half = config.num_features // 2
+        self.log_lengthscales = nn.Parameter(
+            torch.full((config.bottleneck,), config.log_lengthscale_init))
+        # The theory fixes these; the authors train them (less underfitting, still stationary).
+        self.random_weights = nn.Parameter(torch.randn(config.bottleneck, half))
+        self.loc_weights = nn.Parameter(torch.zeros(config.num_features, action_dim))
+        # Per action dimension a lower-triangular square root of the weight covariance, stored
+        # dense and masked (the reference packs it; same function, simpler indexing). Zeros give
+        # the identity after exponentiating the diagonal.
+        n = config.num_features
+        self.scale_tril_raw = nn.Parameter(torch.zeros(action_dim, n, n))
+        self.register_buffer(
+            '_strict_lower', torch.tril(torch.ones(n, n), diagonal=-1), persistent=False)
+        self._activation = ACTIVATIONS[config.activation]
+        self._prior_std = math.sqrt(config.prior_variance)
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the stationary features f(s) of size num_features."""
+        h = self.torso(self.normalizer(obs))
+        wx = (h * torch.exp(self.log_lengthscales)) @ self.random_weights
+        f = torch.cat(
+            (self._activation(wx + _QUARTER_PI), self._activation(wx - _QUARTER_PI)), dim=-1)
+        return f / math.sqrt(self.config.num_features)
+
+    def scale_tril(self) -> torch.Tensor:
+        """Return L_d (action_dim, n, n): strictly lower part plus exponentiated diagonal."""
+        raw = self.scale_tril_raw
+        return raw * self._strict_lower + torch.diag_embed(torch.exp(torch.diagonal(raw, 0, 1, 2)))
+
+    def variance(self, f: torch.Tensor) -> torch.Tensor:
+        """Return var_d = ||L_d^T f||^2 for every action dimension, as one GEMM."""
+        n, d = self.config.num_features, self.action_dim
+        # (n, d*n): column block j holds L_j, so f @ L_all gives every f^T L_j at once.
+        l_all = self.scale_tril().permute(1, 0, 2).reshape(n, d * n)
+        projected = (f @ l_all).view(*f.shape[:-1], d, n)
+        return projected.square().sum(-1)
+
+    def _head(self, f_loc: torch.Tensor, f_var: torch.Tensor) -> TanhGaussian:
+        loc = f_loc @ self.loc_weights
+        scale = self._prior_std * torch.tanh(torch.sqrt(MIN_VAR + self.variance(f_var)))
+        return TanhGaussian(loc, scale)
+
+    def forward(self, obs: torch.Tensor) -> TanhGaussian:
+        """Return the action distribution q(a|s)."""
+        f = self.features(obs)
+        return self._head(f, f)
+
+    def faithful(self, obs: torch.Tensor):
+        """Return (loc, q_cut) for the faithful BC loss.
+
+        The squared error on tanh(loc) trains the mean path; q_cut has a stop-gradient mean and
+        stop-gradient features, so its likelihood trains only the variance (sil/networks.py).
+        """
+        f = self.features(obs)
+        loc = f @ self.loc_weights
+        cut_scale = self._prior_std * torch.tanh(
+            torch.sqrt(MIN_VAR + self.variance(f.detach())))
+        return loc, TanhGaussian(loc.detach(), cut_scale)
+
+
+class MLPPolicy(nn.Module):
+    """SAC's heteroscedastic tanh-Gaussian MLP, log-std squashed into [min, max] (ablation)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: PolicyConfig):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.config = obs_dim, action_dim, config
+        self.normalizer = ObservationNormalizer(obs_dim)
+        self.torso = _mlp(obs_dim, config.hidden_sizes)
+        width = config.hidden_sizes[-1]
+        self.loc_layer = nn.Linear(width, action_dim)
+        self.log_scale_layer = nn.Linear(width, action_dim)
+        for layer in (self.loc_layer, self.log_scale_layer):
+            nn.init.orthogonal_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def _scale(self, h: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.config.mlp_log_std_min, self.config.mlp_log_std_max
+        unit = 0.5 * (torch.tanh(self.log_scale_layer(h)) + 1.0)
+        return math.sqrt(MIN_VAR) + torch.exp(lo + (hi - lo) * unit)
+
+    def forward(self, obs: torch.Tensor) -> TanhGaussian:
+        """Return the action distribution q(a|s)."""
+        h = self.torso(self.normalizer(obs))
+        return TanhGaussian(self.loc_layer(h), self._scale(h))
+
+    def faithful(self, obs: torch.Tensor):
+        """Return (loc, q_cut): stop-gradient mean and torso features for the variance."""
+        h = self.torso(self.normalizer(obs))
+        loc = self.loc_layer(h)
+        return loc, TanhGaussian(loc.detach(), self._scale(h.detach()))
+
+
+def build_policy(obs_dim: int, action_dim: int, config: PolicyConfig) -> nn.Module:
+    """Construct the policy class that config.kind names."""
+    if obs_dim < 1 or action_dim < 1:
+        raise ValueError(f'obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}')
+    cls = HetStatPolicy if config.kind == 'hetstat' else MLPPolicy
+    return cls(obs_dim, action_dim, config)

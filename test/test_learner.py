@@ -1,0 +1,128 @@
+"""Learner behaviour: determinism, checkpoint round trips, phases, episode ends, baselines."""
+
+import numpy as np
+import pytest
+import torch
+
+from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, ready_learner, small_config
+from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from csil_ros.core.config import LearnerConfig, METHODS
+from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.core.replay import DemonstrationReplay
+
+
+def _losses(learner, steps=5):
+    return [metrics_to_floats(learner.update()) for _ in range(steps)]
+
+
+@pytest.mark.parametrize('method', ['csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'sac'])
+def test_same_seed_same_losses(method):
+    assert _losses(ready_learner(method, seed=3)) == _losses(ready_learner(method, seed=3))
+
+
+def test_different_seed_different_losses():
+    assert _losses(ready_learner(seed=1)) != _losses(ready_learner(seed=2))
+
+
+@pytest.mark.parametrize('method', ['csil', 'sqil'])
+def test_checkpoint_round_trip_resumes_exactly(tmp_path, method):
+    learner = ready_learner(method)
+    _losses(learner, 3)
+    save_checkpoint(tmp_path / 'ckpt.pt', learner.state_dict(include_replay=True))
+    expected = _losses(learner, 4)
+    resumed = Learner(OBS_DIM, ACTION_DIM, small_config(method), random_demos())
+    resumed.load_state_dict(load_checkpoint(tmp_path / 'ckpt.pt'))
+    assert resumed.counters == {**learner.counters, 'updates': learner.counters['updates'] - 4}
+    assert _losses(resumed, 4) == expected
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / 'ckpt.pt'
+    save_checkpoint(path, {'a': torch.ones(3)})
+
+    def crash(*args, **kwargs):
+        raise OSError('disk full')
+    monkeypatch.setattr(torch, 'save', crash)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {'a': torch.zeros(3)})
+    assert torch.equal(load_checkpoint(path)['a'], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ['ckpt.pt'], 'no temporary file left behind'
+
+
+def test_checkpoint_refuses_pickled_objects(tmp_path):
+    class Payload:
+        def __reduce__(self):
+            return (print, ('executed',))
+    torch.save({'x': Payload()}, tmp_path / 'evil.pt')
+    with pytest.raises(Exception, match='(?i)weights_only|unsupported|global'):
+        load_checkpoint(tmp_path / 'evil.pt')
+
+
+def test_phases_are_explicit():
+    learner = Learner(OBS_DIM, ACTION_DIM, small_config(), random_demos())
+    before = {k: v.clone() for k, v in learner.policy.state_dict().items()}
+    assert all(torch.equal(v, learner.policy.state_dict()[k]) for k, v in before.items()), \
+        'the constructor must not train'
+    with pytest.raises(RuntimeError, match='start_finetuning'):
+        learner.pretrain_critic(progress=False)
+    learner.pretrain_policy(progress=False)
+    assert learner.counters['bc_steps'] == 20
+
+
+def test_reference_is_frozen_and_reward_model_refined():
+    learner = ready_learner('csil')
+    ref = {k: v.clone() for k, v in learner.nets.reference.state_dict().items()}
+    reward = {k: v.clone() for k, v in learner.nets.reward_model.state_dict().items()}
+    _losses(learner, 3)
+    assert all(torch.equal(v, learner.nets.reference.state_dict()[k]) for k, v in ref.items())
+    assert not all(torch.equal(v, learner.nets.reward_model.state_dict()[k])
+                   for k, v in reward.items())
+
+
+def test_no_refine_ablation_keeps_the_reward_model_fixed():
+    learner = ready_learner('csil_no_refine')
+    reward = {k: v.clone() for k, v in learner.nets.reward_model.state_dict().items()}
+    _losses(learner, 3)
+    assert all(torch.equal(v, learner.nets.reward_model.state_dict()[k])
+               for k, v in reward.items())
+
+
+def test_episode_ends_terminal_versus_truncation():
+    demos = random_demos(episodes=4, steps=5)  # odd episodes end terminally, even ones truncate
+    last = np.flatnonzero(~demos.next_action_valid)
+    assert len(last) == 4 and list(demos.terminal[last]) == [False, True, False, True]
+    assert list(demos.truncated[last]) == [True, False, True, False]
+    assert demos.terminal.sum() == 2 and demos.next_action_valid.sum() == 16
+    replay = DemonstrationReplay(demos)
+    assert torch.equal(replay.discount == 0, torch.as_tensor(demos.terminal))
+    # Within an episode a' is the demonstrator's next action, never the next episode's.
+    np.testing.assert_array_equal(demos.next_action[0:4], demos.action[1:5])
+    assert not np.any(demos.next_action[last])
+
+
+def test_beta_must_stay_below_alpha():
+    config = LearnerConfig()
+    config.finetune.beta = 0.6  # alpha = 1/2 for two action dimensions
+    with pytest.raises(ValueError, match='beta < alpha'):
+        Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+
+
+def test_every_method_is_known_and_bc_does_not_finetune():
+    assert set(METHODS) == {'csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac'}
+    learner = Learner(OBS_DIM, ACTION_DIM, small_config('bc'), random_demos())
+    with pytest.raises(RuntimeError, match='does not finetune'):
+        learner.update()
+
+
+def test_sqil_rewards_demos_one_and_online_zero():
+    learner = ready_learner('sqil')
+    metrics = metrics_to_floats(learner.update())
+    assert metrics['reward_mean'] == pytest.approx(0.5)
+
+
+def test_act_is_deterministic_in_mode_and_bounded():
+    learner = ready_learner('csil')
+    obs = np.zeros((5, OBS_DIM), dtype=np.float32)
+    assert np.array_equal(learner.act(obs, True), learner.act(obs, True))
+    sample = learner.act(obs)
+    assert sample.shape == (5, ACTION_DIM) and np.abs(sample).max() <= 1.0
