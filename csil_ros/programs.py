@@ -1,4 +1,5 @@
-"""The one table of programs: `ros2 run csil_ros <executable>` and `csil-ros <subcommand>`.
+"""
+The one table of programs: `ros2 run csil_ros <executable>` and `csil-ros <subcommand>`.
 
 setup.py reads this file with runpy (it imports nothing), so the console scripts that colcon
 installs into lib/csil_ros and the subcommands of the pip-facing `csil-ros` command cannot drift.

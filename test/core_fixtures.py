@@ -1,11 +1,10 @@
 """Small shared builders for the core tests (not a test module)."""
 
-import numpy as np
-
 from csil_ros.core.config import (BCConfig, CriticConfig, CriticPretrainConfig, LearnerConfig,
                                   PolicyConfig, ReplayConfig)
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
+import numpy as np
 
 OBS_DIM, ACTION_DIM = 6, 2
 

@@ -1,4 +1,5 @@
-"""Coherence (seed Definition 1, Figure 1): BC with HetStat returns to the prior off the data.
+"""
+Coherence (seed Definition 1, Figure 1): BC with HetStat returns to the prior off the data.
 
 BC on a 1-D toy data set with states in [-1, 1]. The coherent reward alpha log(q/p) must be
 >= 0 on demonstrated pairs, < 0 for clearly wrong actions at demonstrated states, and near 0 for
@@ -6,15 +7,14 @@ every action far out of distribution. The plain MLP policy fails the last part: 
 extrapolates and saturates the tanh.
 """
 
-import numpy as np
-import pytest
-import torch
-
 from csil_ros.core.config import BCConfig, LearnerConfig
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
 from csil_ros.core.losses import coherent_reward
 from csil_ros.core.spaces import coherent_alpha, uniform_prior_log_prob
+import numpy as np
+import pytest
+import torch
 
 FAR_STATES = (10.0, -10.0, 100.0, -100.0)
 PROBE_ACTIONS = (-0.9, -0.5, 0.0, 0.5, 0.9)

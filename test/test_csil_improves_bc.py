@@ -1,4 +1,5 @@
-"""A short learning test: CSIL's online phase lifts a deliberately weak BC policy.
+"""
+A short learning test: CSIL's online phase lifts a deliberately weak BC policy.
 
 Task: a 2-D point mass must reach the origin from a random point on the unit circle and stay
 there (25 steps). Three noisy demonstrations and 400 BC steps give a policy that drifts off for
@@ -6,13 +7,12 @@ most start angles; CSIL's coherent reward, which is positive where the demonstra
 (all of them end at the origin), pulls it back. Kept under a minute with small networks.
 """
 
-import numpy as np
-import torch
-
 from csil_ros.core.config import (BCConfig, CriticConfig, CriticPretrainConfig, LearnerConfig,
                                   PolicyConfig, ReplayConfig)
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
+import numpy as np
+import torch
 
 STEPS = 25
 

@@ -2,11 +2,10 @@
 
 import math
 
+from csil_ros.core.distributions import LOG_PROB_THRESHOLD, TanhGaussian
 import pytest
 import torch
 from torch.distributions import Independent, Normal, TanhTransform, TransformedDistribution
-
-from csil_ros.core.distributions import LOG_PROB_THRESHOLD, TanhGaussian
 
 
 def _reference(loc, scale):

@@ -1,14 +1,13 @@
 """Learner behaviour: determinism, checkpoint round trips, phases, episode ends, baselines."""
 
-import numpy as np
-import pytest
-import torch
-
 from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, ready_learner, small_config
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from csil_ros.core.config import LearnerConfig, METHODS
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.replay import DemonstrationReplay
+import numpy as np
+import pytest
+import torch
 
 
 def _losses(learner, steps=5):

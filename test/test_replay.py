@@ -1,12 +1,11 @@
 """Replay stores: FIFO ring semantics, growth, sampling, round trips; the demo data set file."""
 
-import numpy as np
-import pytest
-import torch
-
 from core_fixtures import random_demos
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.replay import OnlineReplay
+import numpy as np
+import pytest
+import torch
 
 
 def _add(buffer, start, count):
@@ -22,7 +21,7 @@ def test_ring_buffer_is_fifo_and_grows_to_capacity():
     _add(buffer, 5000, 7000)
     assert len(buffer) == 10_000 and buffer.inserted == 12_000
     held = set(buffer.state_dict()['columns']['reward'].tolist())
-    assert held == set(float(v) for v in range(2000, 12_000)), 'the oldest 2000 were evicted'
+    assert held == {float(v) for v in range(2000, 12_000)}, 'the oldest 2000 were evicted'
 
 
 def test_state_dict_keeps_insertion_order_across_wraparound():

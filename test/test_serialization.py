@@ -4,13 +4,12 @@ import json
 import pickle
 import struct
 
-import pytest
-import torch
-from safetensors.torch import save as st_save
-
 from core_fixtures import ACTION_DIM, OBS_DIM, ready_learner
 from csil_ros.core.serialization import (policy_from_bytes, policy_info, policy_to_bytes,
                                          PolicyFormatError)
+import pytest
+from safetensors.torch import save as st_save
+import torch
 
 
 @pytest.fixture(scope='module')

@@ -1,17 +1,17 @@
 """Phase 1: faithful behavioural cloning of the demonstrations (csil-implementation.md)."""
 
-import torch
-from tqdm import tqdm
-
 from csil_ros.core import losses
 from csil_ros.core.config import BCConfig
 from csil_ros.core.replay import DemonstrationReplay
+import torch
+from tqdm import tqdm
 
 
 def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConfig,
              generator: torch.Generator, steps: int = None, progress: bool = True,
              on_metrics=None, log_every: int = 500) -> dict:
-    """Train policy in place with Adam on the faithful BC loss; return the last metrics.
+    """
+    Train policy in place with Adam on the faithful BC loss; return the last metrics.
 
     on_metrics(step, metrics) is called every log_every steps with float metrics.
     """

@@ -1,4 +1,5 @@
-"""Atomic learner checkpoints: write to a temporary file, fsync, rename over the old one.
+"""
+Atomic learner checkpoints: write to a temporary file, fsync, rename over the old one.
 
 A crash at any moment leaves either the previous checkpoint or the new one, never a torn file
 (the failure of LeRobot PR 4562). The state holds only tensors and plain containers, so it is

@@ -1,4 +1,5 @@
-"""Typed configuration of the CSIL core, one dataclass per concern.
+"""
+Typed configuration of the CSIL core, one dataclass per concern.
 
 Defaults are the authors' constants (csil-implementation.md, read from google-deepmind/csil at
 f23a89b); a field that deviates says so.
@@ -152,11 +153,12 @@ def learner_config_from_dict(values: dict) -> LearnerConfig:
             known = set(cls.__dataclass_fields__)
             unknown = sorted(set(value or {}) - known)
             if unknown:
-                raise ValueError(f'unknown keys in learner.{key}: {unknown}; known: {sorted(known)}')
+                raise ValueError(
+                    f'unknown keys in learner.{key}: {unknown}; known: {sorted(known)}')
             kwargs[key] = cls(**(value or {}))
         elif key in LearnerConfig.__dataclass_fields__:
             kwargs[key] = value
         else:
-            raise ValueError(
-                f'unknown learner key {key!r}; known: {sorted(LearnerConfig.__dataclass_fields__)}')
+            known = sorted(LearnerConfig.__dataclass_fields__)
+            raise ValueError(f'unknown learner key {key!r}; known: {known}')
     return LearnerConfig(**kwargs)

@@ -1,14 +1,14 @@
 """The state-action critic of the reference code, optionally twinned."""
 
+from csil_ros.core.config import CriticConfig
+from csil_ros.core.normalization import ObservationNormalizer
 import torch
 from torch import nn
 
-from csil_ros.core.config import CriticConfig
-from csil_ros.core.normalization import ObservationNormalizer
-
 
 class Critic(nn.Module):
-    """Q(s, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) per head.
+    """
+    Q(s, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) per head.
 
     With num_critics > 1 the heads run as one batched network and forward returns their
     minimum (twin critics); with one head it is the reference's single critic.

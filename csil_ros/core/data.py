@@ -1,4 +1,5 @@
-"""The demonstration data set: CSIL's (s, a, s', a', done) with episode structure.
+"""
+The demonstration data set: CSIL's (s, a, s', a', done) with episode structure.
 
 Stored as safetensors (arrays) with JSON metadata: the same safe, mmap-able format as the policy
 weights, readable without this package, and nothing in it can execute code when loaded.
@@ -19,7 +20,8 @@ _ARRAYS = ('observation', 'action', 'next_observation', 'next_action', 'next_act
 
 @dataclass
 class DemonstrationSet:
-    """Transitions in episode order; row i is (s_i, a_i, s'_i, a'_i) of episode episode_index[i].
+    """
+    Transitions in episode order; row i is (s_i, a_i, s'_i, a'_i) of episode episode_index[i].
 
     terminal marks a true end (no bootstrap), truncated a time limit (bootstrap from s'). The
     SARSA next action a' is the demonstrator's next action within the episode; on the last step
@@ -117,7 +119,8 @@ class DemonstrationSet:
 
 
 def transitions_from_episodes(episodes, metadata=None) -> DemonstrationSet:
-    """Build a set from episodes, each a dict with 'observations' (T+1, o), 'actions' (T, a).
+    """
+    Build a set from episodes, each a dict with 'observations' (T+1, o), 'actions' (T, a).
 
     Each episode dict also carries 'terminal' (bool: the last step ended the task) and optionally
     'truncated' (bool, default: not terminal).

@@ -1,4 +1,5 @@
-"""Tanh-squashed diagonal Gaussian with the log-probability clipping of Acme.
+"""
+Tanh-squashed diagonal Gaussian with the log-probability clipping of Acme.
 
 Acme's TanhTransformedDistribution (the authors' policy head) clips |a| to 0.999 and gives
 actions beyond it the average density of the Gaussian tail mass mapped there, so log-probs stay

@@ -1,4 +1,5 @@
-"""The learner: networks, optimisers and counters of one run; phases are explicit calls.
+"""
+The learner: networks, optimisers and counters of one run; phases are explicit calls.
 
     learner = Learner(obs_dim, action_dim, config, demos)   # builds, does not train
     learner.pretrain_policy()                               # Phase 1 (BC), or load_policy()
@@ -8,10 +9,6 @@
 """
 
 import copy
-
-import numpy as np
-import torch
-from tqdm import tqdm
 
 from csil_ros.core import bc, updates
 from csil_ros.core.config import LearnerConfig, MAX_REWARD, method_uses_coherent_reward
@@ -23,6 +20,9 @@ from csil_ros.core.runtime import resolve_device, set_torch_threads
 from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes
 from csil_ros.core.spaces import (check_refinement_temperature, coherent_alpha,
                                   uniform_prior_log_prob)
+import numpy as np
+import torch
+from tqdm import tqdm
 
 
 def metrics_to_floats(metrics: dict) -> dict:

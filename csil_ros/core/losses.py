@@ -1,12 +1,12 @@
-"""CSIL's losses as pure functions of tensors: each returns (loss, metrics).
+"""
+CSIL's losses as pure functions of tensors: each returns (loss, metrics).
 
 Names follow csil-implementation.md and the seed paper; metrics are detached scalar tensors, so a
 caller decides when to synchronise and log.
 """
 
-import torch
-
 from csil_ros.core.distributions import TanhGaussian
+import torch
 
 
 def _metrics(**values):
@@ -14,7 +14,8 @@ def _metrics(**values):
 
 
 def faithful_bc_loss(loc: torch.Tensor, cut_dist: TanhGaussian, action: torch.Tensor):
-    """Phase 1: mean((tanh(loc) - a)^2) + mean(-log q_cut(a|s)).
+    """
+    Phase 1: mean((tanh(loc) - a)^2) + mean(-log q_cut(a|s)).
 
     The squared error trains the mean path, the likelihood of the cut distribution (stop-gradient
     mean and features) only the variance (csil-implementation.md, Phase 1).
@@ -30,7 +31,8 @@ def coherent_reward(log_q: torch.Tensor, prior_log_prob: float, alpha: float) ->
 
 
 def action_jacobian_penalty(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """Return sqrt(mean_b ||dQ(s_b, a_b)/da_b||^2); needs action.requires_grad and q from it.
+    """
+    Return sqrt(mean_b ||dQ(s_b, a_b)/da_b||^2); needs action.requires_grad and q from it.
 
     Q is evaluated per sample, so the gradient of sum(Q) is the per-sample Jacobian; the graph is
     kept so that the penalty itself can be differentiated (sil/config.py, grad_norm_sf).
@@ -50,7 +52,8 @@ def soft_bellman_loss(q: torch.Tensor, reward: torch.Tensor, discount: torch.Ten
 
 def reward_refinement_loss(demo_reward: torch.Tensor, online_reward: torch.Tensor,
                            log_ratio_floor: float):
-    """Return -mean_demo r + mean_online [exp(-max(r, floor)) - 1 + r].
+    """
+    Return -mean_demo r + mean_online [exp(-max(r, floor)) - 1 + r].
 
     Raising the demonstrations' reward keeps the BC likelihood; the second term is an
     f-divergence (KL) estimator that can never be negative and pulls the online reward down
@@ -70,7 +73,8 @@ def reward_refinement_loss(demo_reward: torch.Tensor, online_reward: torch.Tenso
 
 def actor_loss(q_pi: torch.Tensor, log_pi: torch.Tensor, log_prior: torch.Tensor,
                temperature):
-    """Return mean(temperature (log pi(a|s) - log prior(a|s)) - Q(s, a)), a ~ pi (seed Eq. 3).
+    """
+    Return mean(temperature (log pi(a|s) - log prior(a|s)) - Q(s, a)), a ~ pi (seed Eq. 3).
 
     CSIL's prior is the frozen BC policy with temperature beta; SAC and SQIL use the entropy
     (log prior = 0) with a tuned temperature.

@@ -1,4 +1,5 @@
-"""Observation normalisation stored inside the networks, so it travels with the saved policy.
+"""
+Observation normalisation stored inside the networks, so it travels with the saved policy.
 
 The reference code does not normalise observations (csil-implementation.md); we do, because robot
 observations mix radians, metres and m/s, and we keep the statistics as buffers of the policy so

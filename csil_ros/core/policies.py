@@ -1,4 +1,5 @@
-"""Policies: the stationary HetStat tanh-Gaussian of CSIL and SAC's heteroscedastic MLP.
+"""
+Policies: the stationary HetStat tanh-Gaussian of CSIL and SAC's heteroscedastic MLP.
 
 A policy is a model, not an algorithm: the same class serves as the actor being finetuned, the
 reward model and the frozen BC reference. Both map observations to a TanhGaussian.
@@ -6,12 +7,11 @@ reward model and the frozen BC reference. Both map observations to a TanhGaussia
 
 import math
 
-import torch
-from torch import nn
-
 from csil_ros.core.config import MIN_VAR, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.normalization import ObservationNormalizer
+import torch
+from torch import nn
 
 _PI = math.pi
 _QUARTER_PI = math.pi / 4.0
@@ -59,7 +59,8 @@ def _mlp(in_dim: int, sizes) -> nn.Sequential:
 
 
 class HetStatPolicy(nn.Module):
-    """Stationary heteroscedastic tanh-Gaussian (seed Eq. 4; Watson et al. 2023).
+    """
+    Stationary heteroscedastic tanh-Gaussian (seed Eq. 4; Watson et al. 2023).
 
     Mean and variance are linear and quadratic forms of stationary periodic features, both zero
     or prior-valued at initialisation and away from the data, so the policy returns to the
@@ -119,7 +120,8 @@ class HetStatPolicy(nn.Module):
         return self._head(f, f)
 
     def faithful(self, obs: torch.Tensor):
-        """Return (loc, q_cut) for the faithful BC loss.
+        """
+        Return (loc, q_cut) for the faithful BC loss.
 
         The squared error on tanh(loc) trains the mean path; q_cut has a stop-gradient mean and
         stop-gradient features, so its likelihood trains only the variance (sil/networks.py).

@@ -1,4 +1,5 @@
-"""Replay: a fixed demonstration store and an online FIFO ring buffer, sampled in a mix.
+"""
+Replay: a fixed demonstration store and an online FIFO ring buffer, sampled in a mix.
 
 Demonstrations are never inserted into the online buffer (csil-implementation.md, Phase 3); each
 update draws demo_batch_size demonstration and online_batch_size online transitions.
@@ -6,10 +7,9 @@ update draws demo_batch_size demonstration and online_batch_size online transiti
 
 from dataclasses import dataclass
 
+from csil_ros.core.data import DemonstrationSet
 import numpy as np
 import torch
-
-from csil_ros.core.data import DemonstrationSet
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""A policy as safetensors bytes: weights, architecture, normalisation, version and step.
+"""
+A policy as safetensors bytes: weights, architecture, normalisation, version and step.
 
 These bytes travel on the weights topic and sit in run folders. Loading parses a bounded JSON
 header and raw tensors, never code, and refuses bytes whose architecture, names or shapes do not
@@ -10,13 +11,12 @@ import hashlib
 import json
 import struct
 
-import torch
+from csil_ros.core.config import PolicyConfig
+from csil_ros.core.policies import build_policy
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
-
-from csil_ros.core.config import PolicyConfig
-from csil_ros.core.policies import build_policy
+import torch
 
 POLICY_FORMAT = 'csil_ros.policy/1'
 MAX_POLICY_BYTES = 256 * 1024 * 1024  # cap checked before parsing anything
@@ -105,7 +105,8 @@ def policy_info(data: bytes) -> PolicyInfo:
 
 
 def policy_from_bytes(data: bytes, expected_architecture: dict = None):
-    """Rebuild a policy from bytes; return (policy, info).
+    """
+    Rebuild a policy from bytes; return (policy, info).
 
     expected_architecture (PolicyInfo.architecture() of the receiver's policy) makes a
     mismatch an error instead of a silent change of network.

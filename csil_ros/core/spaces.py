@@ -1,4 +1,5 @@
-"""Action spaces: physical bounds mapped to the policy's [-1, 1]^d, and the uniform prior.
+"""
+Action spaces: physical bounds mapped to the policy's [-1, 1]^d, and the uniform prior.
 
 CSIL (csil-implementation.md, "Spaces") assumes actions rescaled to [-1, 1]^d with a uniform prior,
 log p(a) = -d log 2; the coherent temperature is alpha = 1 / d.
@@ -61,7 +62,8 @@ def uniform_prior_log_prob(action_dim: int) -> float:
 
 
 def coherent_alpha(action_dim: int) -> float:
-    """Return CSIL's reward temperature alpha = 1 / d.
+    """
+    Return CSIL's reward temperature alpha = 1 / d.
 
     The authors' code: "normalizes reward values -- do not change" (csil-implementation.md).
     """

@@ -1,4 +1,5 @@
-"""The update steps of Phases 2 and 3, reading top to bottom like the paper (CleanRL style).
+"""
+The update steps of Phases 2 and 3, reading top to bottom like the paper (CleanRL style).
 
 Each step takes the networks, their optimisers, minibatches and a generator, changes the
 parameters and returns detached metrics; nothing here logs.
@@ -6,13 +7,12 @@ parameters and returns detached metrics; nothing here logs.
 
 from dataclasses import dataclass
 
-import torch
-from torch import nn
-from torch.func import functional_call
-
 from csil_ros.core import losses
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.replay import Batch
+import torch
+from torch import nn
+from torch.func import functional_call
 
 
 @dataclass
@@ -91,7 +91,8 @@ def critic_pretrain_step(nets: Networks, critic_opt: torch.optim.Optimizer, demo
 
 def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
                   s: UpdateSettings, generator: torch.Generator) -> dict:
-    """Phase 3: one soft actor-critic update on demo + online transitions.
+    """
+    Phase 3: one soft actor-critic update on demo + online transitions.
 
     All gradients come from the networks as they are at the start of the step (as the
     reference's JAX update does), so one backward pass serves actor, critic, reward model and

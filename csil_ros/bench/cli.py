@@ -1,0 +1,29 @@
+"""
+Dispatch `csil-ros bench <name>` (and `ros2 run csil_ros bench <name>`) to a benchmark.
+
+Each benchmark prints a readable report and, with --json, one JSON object as its last line.
+"""
+
+import argparse
+import importlib
+import sys
+
+# benchmark name -> (module with main(argv), help)
+BENCHMARKS = {
+    'learner': ('csil_ros.bench.learner',
+                'CSIL and SAC update steps per second and the fraction of the matmul roofline'),
+}
+
+
+def main(argv=None) -> int:
+    """Run one benchmark by name."""
+    parser = argparse.ArgumentParser(prog='csil-ros bench', description=__doc__.strip())
+    parser.add_argument('name', choices=sorted(BENCHMARKS),
+                        help='; '.join(f'{k}: {v[1]}' for k, v in BENCHMARKS.items()))
+    args, rest = parser.parse_known_args(argv)
+    module = importlib.import_module(BENCHMARKS[args.name][0])
+    return module.main(rest)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

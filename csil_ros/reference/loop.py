@@ -1,0 +1,268 @@
+"""
+The single-process reference loop: demonstrations, BC, critic pretraining, online CSIL.
+
+No ROS transport: it is how the algorithm's quality is judged apart from the node suite.
+Resumable: a run folder with a checkpoint continues where it stopped (at an episode start).
+
+    csil-ros reference --config config/reference_push.yaml [--method sqil] [--seed 1]
+"""
+
+import argparse
+from dataclasses import asdict, dataclass, field
+import json
+from pathlib import Path
+import sys
+import time
+
+from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from csil_ros.core.config import learner_config_from_dict, LearnerConfig, METHODS
+from csil_ros.core.data import DemonstrationSet
+from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.reference import results
+from csil_ros.reference.experts import make_expert
+from csil_ros.reference.rollouts import collect_demonstrations, evaluate
+import numpy as np
+from sim_bridge.tasks import DEFAULT_TASK, make_task, TASK_NAMES
+import torch
+from tqdm import tqdm
+import yaml
+
+EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes never reuse demonstration or training seeds
+
+
+@dataclass
+class ReferenceConfig:
+    """One reference-loop run."""
+
+    task: str = DEFAULT_TASK
+    method: str = 'csil'
+    seed: int = 0
+    demo_episodes: int = 10  # expert episodes, or the first N of the demonstration file
+    demos: str = ''  # a DemonstrationSet file; empty: roll out the task's expert
+    policy: str = ''  # a pretrained policy (safetensors bytes) instead of BC
+    env_steps: int = 20_000  # online budget, including the BC-collected warm-up
+    eval_every: int = 2_000
+    eval_episodes: int = 20
+    checkpoint_every: int = 5_000
+    run_dir: str = ''  # empty: runs/reference/<task>-<method>-s<seed>
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+
+
+def load_config(path: str, overrides: dict) -> ReferenceConfig:
+    """Read a YAML run config (optional) and apply command-line overrides."""
+    values = {}
+    if path:
+        with open(path) as handle:
+            values = yaml.safe_load(handle) or {}
+    learner_values = values.pop('learner', {}) or {}
+    known = set(ReferenceConfig.__dataclass_fields__) - {'learner'}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f'unknown keys in {path}: {unknown}; known: {sorted(known)}')
+    values.update({k: v for k, v in overrides.items() if v is not None and k in known})
+    for key in ('method', 'seed'):
+        if key in values:
+            learner_values[key] = values[key]
+    config = ReferenceConfig(**values, learner=learner_config_from_dict(learner_values))
+    if config.task not in TASK_NAMES:
+        raise ValueError(f'unknown task {config.task!r}; known: {", ".join(TASK_NAMES)}')
+    for key in ('threads', 'device'):
+        if overrides.get(key) is not None:
+            setattr(config.learner, 'torch_threads' if key == 'threads' else key, overrides[key])
+    return config
+
+
+def _demonstrations(config: ReferenceConfig, env):
+    if config.demos:
+        demos = DemonstrationSet.load(config.demos)
+        return demos.first_episodes(min(config.demo_episodes, demos.num_episodes)), None
+    expert = make_expert(config.task, env)
+    return collect_demonstrations(env, expert, config.demo_episodes, config.seed * 1000,
+                                  config.task)
+
+
+class ReferenceRun:
+    """State of one run: env, learner, evaluation history, counters."""
+
+    def __init__(self, config: ReferenceConfig, run_dir: Path, progress: bool = True):
+        self.config, self.run_dir, self.progress = config, run_dir, progress
+        self.env = make_task(config.task)
+        self.eval_env = make_task(config.task)
+        self.success_task = bool(getattr(self.env.unwrapped, 'has_success', False))
+        self.demos, demo_stats = _demonstrations(config, self.env)
+        self.demos.save(run_dir / 'demos.safetensors')
+        self.demo_stats = demo_stats
+        obs_dim, action_dim = self.demos.obs_dim, self.demos.action_dim
+        self.learner = Learner(obs_dim, action_dim, config.learner, self.demos)
+        self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
+
+    def _evaluate(self):
+        return evaluate(self.eval_env, lambda o: self.learner.act(o, deterministic=True),
+                        self.config.eval_episodes, EVAL_SEED_OFFSET + self.config.seed * 1000)
+
+    def pretrain(self):
+        """Phase 1 (or a given policy), BC evaluation, then Phase 2 for coherent methods."""
+        if self.config.policy:
+            self.learner.load_policy(Path(self.config.policy).read_bytes())
+        elif self.config.method != 'sac':
+            self.learner.pretrain_policy(progress=self.progress)
+        self.bc_level = self._evaluate()
+        self._log(f'BC policy: {self._score(self.bc_level)}')
+        if self.config.method == 'bc':
+            return
+        self.learner.start_finetuning()
+        if self.learner.coherent:
+            self.learner.pretrain_critic(progress=self.progress)
+
+    def _score(self, evaluation):
+        if self.success_task:
+            return f'success {evaluation["success_rate"]:.2f}'
+        return f'return {evaluation["return_mean"]:.1f} +- {evaluation["return_std"]:.1f}'
+
+    def _log(self, text):
+        tqdm.write(text) if self.progress else print(text, flush=True)
+
+    def train(self):
+        """Online interaction, one update per environment step, periodic evaluation."""
+        cfg, start = self.config, time.time() - self.wall_offset
+        obs, _ = self.env.reset(seed=cfg.seed * 1000 + 500_000 + self.env_steps)
+        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, desc=f'{cfg.method} online',
+                   unit='step', disable=not self.progress, mininterval=1.0)
+        metrics = {}
+        while self.env_steps < cfg.env_steps:
+            action = self.learner.act(obs)
+            next_obs, _, terminated, truncated, _ = self.env.step(action)
+            self.learner.online_replay.add(obs, action, 0.0, next_obs, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                obs, _ = self.env.reset()
+            self.env_steps += 1
+            bar.update(1)
+            if self.learner.ready_to_update():
+                metrics = self.learner.update()
+            if self.env_steps % cfg.eval_every == 0 or self.env_steps == cfg.env_steps:
+                self._record(self._evaluate(), time.time() - start, metrics)
+                bar.set_postfix_str(self._score(self.history[-1]['evaluation']))
+            if self.env_steps % cfg.checkpoint_every == 0:
+                self.wall_offset = time.time() - start
+                self.save_checkpoint()
+        bar.close()
+        self.wall_offset = time.time() - start
+
+    def _record(self, evaluation, wall_s, metrics):
+        row = {'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
+               'wall_s': round(wall_s, 2), 'eval_return_mean': evaluation['return_mean'],
+               'eval_return_std': evaluation['return_std'],
+               'eval_success_rate': evaluation['success_rate'],
+               'policy_version': self.learner.counters['updates'], 'evaluation': evaluation,
+               'learner': metrics_to_floats(metrics) if metrics else {}}
+        self.history.append(row)
+        self._log(f'step {self.env_steps}: {self._score(evaluation)} '
+                  f'({row["updates"]} updates, {wall_s:.0f} s)')
+
+    def save_checkpoint(self):
+        """Write learner (with online replay) and loop state atomically."""
+        state = {'learner': self.learner.state_dict(include_replay=True),
+                 'loop': {'env_steps': self.env_steps, 'wall_offset': self.wall_offset,
+                          'history': json.dumps(self.history),
+                          'bc_level': json.dumps(self.bc_level)}}
+        save_checkpoint(self.run_dir / 'checkpoint.pt', state)
+
+    def restore(self, state):
+        """Resume from a checkpoint written by save_checkpoint."""
+        self.learner.load_state_dict(state['learner'])
+        loop = state['loop']
+        self.env_steps, self.wall_offset = int(loop['env_steps']), float(loop['wall_offset'])
+        self.history = json.loads(loop['history'])
+        self.bc_level = json.loads(loop['bc_level'])
+
+    def finish(self) -> dict:
+        """Write metrics, the learning curve and the final policy; return the summary."""
+        final = self.history[-1]['evaluation'] if self.history else self.bc_level
+        summary = {'task': self.config.task, 'method': self.config.method,
+                   'seed': self.config.seed, 'demo_episodes': self.demos.num_episodes,
+                   'demo_transitions': len(self.demos.observation),
+                   'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
+                   'wall_s': round(self.wall_offset, 1), 'success_task': self.success_task,
+                   'bc': self.bc_level, 'final': final, 'config': _jsonable(self.config)}
+        if self.demo_stats:
+            summary['expert_success_rate'] = float(np.mean([s['success']
+                                                            for s in self.demo_stats]))
+        results.write_metrics(self.run_dir, self.history, summary)
+        if self.history:
+            results.plot_learning_curve(
+                self.run_dir / 'learning_curve.png', self.history, self.bc_level,
+                f'{self.config.task}: {self.config.method}, {self.demos.num_episodes} demos, '
+                f'seed {self.config.seed}', self.success_task)
+        (self.run_dir / 'policy.safetensors').write_bytes(
+            self.learner.export_policy(self.learner.counters['updates']))
+        return summary
+
+
+def _jsonable(config: ReferenceConfig) -> dict:
+    values = asdict(config)
+    return json.loads(json.dumps(values, default=list))
+
+
+def run(config: ReferenceConfig, run_dir: Path, resume: bool = True,
+        progress: bool = True) -> dict:
+    """Run (or resume) one reference experiment and return its summary."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / 'config.yaml').write_text(yaml.safe_dump(_jsonable(config), sort_keys=False))
+    torch.manual_seed(config.seed)
+    experiment = ReferenceRun(config, run_dir, progress)
+    checkpoint = run_dir / 'checkpoint.pt'
+    if resume and checkpoint.exists():
+        experiment.restore(load_checkpoint(checkpoint))
+        experiment._log(f'resumed {run_dir} at step {experiment.env_steps}')
+    else:
+        experiment.pretrain()
+        experiment.save_checkpoint()
+    if config.method != 'bc':
+        experiment.train()
+        experiment.save_checkpoint()
+    return experiment.finish()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog='csil-ros reference', description=__doc__.split('\n\n')[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument('--config', default='', help='YAML run config (config/reference_*.yaml)')
+    parser.add_argument('--task', choices=TASK_NAMES)
+    parser.add_argument('--method', choices=METHODS)
+    parser.add_argument('--seed', type=int)
+    parser.add_argument('--demo-episodes', dest='demo_episodes', type=int)
+    parser.add_argument('--demos', help='demonstration set file (from import-demos)')
+    parser.add_argument('--policy', help='pretrained policy file instead of BC')
+    parser.add_argument('--env-steps', dest='env_steps', type=int)
+    parser.add_argument('--eval-every', dest='eval_every', type=int)
+    parser.add_argument('--eval-episodes', dest='eval_episodes', type=int)
+    parser.add_argument('--run-dir', dest='run_dir')
+    parser.add_argument('--threads', type=int, help='torch CPU threads (0: one per core)')
+    parser.add_argument('--device', help='cpu or cuda[:N]')
+    parser.add_argument('--fresh', action='store_true',
+                        help='ignore an existing checkpoint in the run folder')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bars')
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of `csil-ros reference` and `ros2 run csil_ros reference_loop`."""
+    args = build_parser().parse_args(argv)
+    try:
+        config = load_config(args.config, vars(args))
+    except (OSError, ValueError, TypeError) as err:
+        print(f'csil-ros reference: {err}', file=sys.stderr)
+        return 2
+    run_dir = Path(config.run_dir or
+                   f'runs/reference/{config.task}-{config.method}-s{config.seed}')
+    summary = run(config, run_dir, resume=not args.fresh, progress=not args.no_progress)
+    print(f'BC: {summary["bc"]}\nfinal ({summary["method"]}): {summary["final"]}\n'
+          f'run folder: {run_dir}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""Run-folder outputs of an experiment: metrics CSV and JSON, and the learning-curve PNG."""
+
+import csv
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use('Agg')  # files only: no display on robots' learning machines or in CI
+import matplotlib.pyplot as plt  # noqa: E402
+
+CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_return_mean', 'eval_return_std',
+              'eval_success_rate', 'policy_version')
+
+
+def write_metrics(run_dir: Path, history: list, summary: dict) -> None:
+    """Write metrics.csv (one row per evaluation) and metrics.json (summary and rows)."""
+    with open(run_dir / 'metrics.csv', 'w', newline='') as handle:
+        writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS, extrasaction='ignore')
+        writer.writeheader()
+        writer.writerows(history)
+    with open(run_dir / 'metrics.json', 'w') as handle:
+        json.dump({**summary, 'evaluations': history}, handle, indent=2)
+
+
+def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
+                        success_task: bool) -> None:
+    """Plot evaluation score against environment steps with the BC policy's level drawn in."""
+    key = 'eval_success_rate' if success_task else 'eval_return_mean'
+    label = 'success rate' if success_task else 'return'
+    steps = [row['env_steps'] for row in history]
+    values = [row[key] for row in history]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    ax.plot(steps, values, marker='o', label='finetuned policy (deterministic)')
+    if not success_task:
+        low = [row['eval_return_mean'] - row['eval_return_std'] for row in history]
+        high = [row['eval_return_mean'] + row['eval_return_std'] for row in history]
+        ax.fill_between(steps, low, high, alpha=0.2)
+    bc_value = bc_level['success_rate' if success_task else 'return_mean']
+    ax.axhline(bc_value, color='tab:red', linestyle='--', label=f'BC policy ({bc_value:.2f})')
+    ax.set_xlabel('environment steps')
+    ax.set_ylabel(f'evaluation {label}')
+    if success_task:
+        ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc='lower right')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
