@@ -32,6 +32,7 @@ def test_round_trip_gives_identical_actions(learner):
     policy, info = policy_from_bytes(data)
     assert (info.version, info.step, info.obs_dim, info.action_dim) == (
         7, learner.counters['updates'], OBS_DIM, ACTION_DIM)
+    policy.variance_dtype = learner.policy.variance_dtype  # a compute setting, not serialised
     obs = torch.randn(16, OBS_DIM)
     with torch.no_grad():
         ours, theirs = learner.policy(obs), policy(obs)

@@ -37,13 +37,21 @@ def count_flops(fn) -> int:
 
 
 def matmul_gflops(size: int = 1024, seconds: float = 2.0, dtype=torch.float32) -> float:
-    """Measure this machine's sustained square-GEMM rate in GFLOP/s (the roofline)."""
+    """
+    Measure this machine's float32 square-GEMM peak in GFLOP/s (the roofline).
+
+    The best of five short trials, so that a moment of contention does not lower the roofline
+    and flatter the fraction measured against it.
+    """
     a = torch.randn(size, size, dtype=dtype)
     b = torch.randn(size, size, dtype=dtype)
     for _ in range(3):
         a @ b
-    count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        a @ b
-        count += 1
-    return 2.0 * size ** 3 * count / (time.perf_counter() - start) / 1e9
+    best = 0.0
+    for _ in range(5):
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds / 5:
+            a @ b
+            count += 1
+        best = max(best, 2.0 * size ** 3 * count / (time.perf_counter() - start) / 1e9)
+    return best

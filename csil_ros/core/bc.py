@@ -3,6 +3,7 @@
 from csil_ros.core import losses
 from csil_ros.core.config import BCConfig
 from csil_ros.core.replay import DemonstrationReplay
+from csil_ros.core.runtime import adam
 import torch
 from tqdm import tqdm
 
@@ -16,7 +17,7 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
     on_metrics(step, metrics) is called every log_every steps with float metrics.
     """
     steps = config.steps if steps is None else steps
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    optimizer = adam(policy.parameters(), config.learning_rate)
     last = {}
     bar = tqdm(range(steps), desc='BC pretraining', disable=not progress, unit='step',
                mininterval=1.0)

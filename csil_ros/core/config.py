@@ -123,6 +123,9 @@ class LearnerConfig:
     seed: int = 0
     device: str = 'cpu'  # 'cpu', 'cuda' or 'cuda:N'; CUDA only when asked for
     torch_threads: int = 0  # 0 leaves torch's default
+    # HetStat variance GEMM precision: 'auto' uses bf16 where the hardware multiplies it
+    # natively (AMX / AVX512-BF16, Ampere+ GPUs), else float32; see test_policies.py.
+    variance_precision: str = 'auto'
 
     def __post_init__(self):
         """Validate the method and apply what it implies."""

@@ -16,7 +16,7 @@ from csil_ros.core.critics import Critic
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.policies import build_policy
 from csil_ros.core.replay import DemonstrationReplay, OnlineReplay
-from csil_ros.core.runtime import resolve_device, set_torch_threads
+from csil_ros.core.runtime import adam, resolve_device, set_torch_threads, variance_dtype
 from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes
 from csil_ros.core.spaces import (check_refinement_temperature, coherent_alpha,
                                   uniform_prior_log_prob)
@@ -58,6 +58,8 @@ class Learner:
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed + 1)
         self.index_generator = torch.Generator().manual_seed(config.seed + 2)
         actor = build_policy(obs_dim, action_dim, config.policy).to(self.device)
+        if config.policy.kind == 'hetstat':
+            actor.variance_dtype = variance_dtype(config.variance_precision, self.device)
         critic = Critic(obs_dim, action_dim, config.critic).to(self.device)
         if demos is not None:
             mean, std = demos.observation_statistics()
@@ -84,14 +86,13 @@ class Learner:
     def _finetune_optimizers(self) -> updates.Optimizers:
         ft = self.config.finetune
         opts = updates.Optimizers(
-            actor=torch.optim.Adam(self.nets.actor.parameters(), lr=ft.actor_learning_rate),
-            critic=torch.optim.Adam(self.nets.critic.parameters(), lr=ft.critic_learning_rate))
+            actor=adam(self.nets.actor.parameters(), ft.actor_learning_rate),
+            critic=adam(self.nets.critic.parameters(), ft.critic_learning_rate))
         if self.nets.reward_model is not None and ft.refine_reward:
             opts.reward = torch.optim.SGD(self.nets.reward_model.parameters(),
                                           lr=ft.reward_learning_rate)
         if self.nets.log_temperature is not None:
-            opts.temperature = torch.optim.Adam([self.nets.log_temperature],
-                                                lr=ft.entropy_learning_rate)
+            opts.temperature = adam([self.nets.log_temperature], ft.entropy_learning_rate)
         return opts
 
     @property
@@ -128,7 +129,7 @@ class Learner:
             raise RuntimeError('call start_finetuning() before pretrain_critic()')
         cfg = self.config.critic_pretrain
         steps = cfg.steps if steps is None else steps
-        optimizer = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.learning_rate)
+        optimizer = adam(self.nets.critic.parameters(), cfg.learning_rate)
         last = {}
         bar = tqdm(range(steps), desc='critic pretraining', disable=not progress, unit='step',
                    mininterval=1.0)

@@ -15,18 +15,19 @@ from torch import nn
 
 _PI = math.pi
 _QUARTER_PI = math.pi / 4.0
+_HALF_PI = math.pi / 2.0
+TRIANGLE_SCALE = 1.1107207345  # pi / (2 sqrt 2)
 
 
 def _triangle(x: torch.Tensor) -> torch.Tensor:
-    # tri(x) = (x - pi z)(-1)^z with z = floor(x/pi + 1/2) (sil/networks.py).
-    z = torch.floor(x / _PI + 0.5)
-    sign = 1.0 - 2.0 * torch.remainder(z, 2.0)
-    return (x - _PI * z) * sign
+    # tri(x) = (x - pi z)(-1)^z, z = floor(x/pi + 1/2) (sil/networks.py), written as
+    # pi/2 - |((x + pi/2) mod 2pi) - pi|: the same wave in five elementwise passes, not nine.
+    return _HALF_PI - torch.abs(torch.remainder(x + _HALF_PI, 2.0 * _PI) - _PI)
 
 
 def triangle_activation(x: torch.Tensor) -> torch.Tensor:
     """Return the triangle wave scaled by pi / (2 sqrt 2) to match sin's second moment."""
-    return 1.1107207345 * _triangle(x)
+    return TRIANGLE_SCALE * _triangle(x)
 
 
 def periodic_relu_activation(x: torch.Tensor) -> torch.Tensor:
@@ -87,14 +88,18 @@ class HetStatPolicy(nn.Module):
             '_strict_lower', torch.tril(torch.ones(n, n), diagonal=-1), persistent=False)
         self._activation = ACTIVATIONS[config.activation]
         self._prior_std = math.sqrt(config.prior_variance)
+        self._feature_norm = 1.0 / math.sqrt(config.num_features)
+        # Compute precision of the variance GEMM, the dominant cost (a setting of the machine,
+        # not of the architecture: set_variance_dtype, not PolicyConfig).
+        self.variance_dtype = torch.float32
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Return the stationary features f(s) of size num_features."""
         h = self.torso(self.normalizer(obs))
         wx = (h * torch.exp(self.log_lengthscales)) @ self.random_weights
-        f = torch.cat(
-            (self._activation(wx + _QUARTER_PI), self._activation(wx - _QUARTER_PI)), dim=-1)
-        return f / math.sqrt(self.config.num_features)
+        # Both phases in one activation call: half the elementwise passes.
+        phases = torch.cat((wx + _QUARTER_PI, wx - _QUARTER_PI), dim=-1)
+        return self._activation(phases) * self._feature_norm
 
     def scale_tril(self) -> torch.Tensor:
         """Return L_d (action_dim, n, n): strictly lower part plus exponentiated diagonal."""
@@ -106,8 +111,13 @@ class HetStatPolicy(nn.Module):
         n, d = self.config.num_features, self.action_dim
         # (n, d*n): column block j holds L_j, so f @ L_all gives every f^T L_j at once.
         l_all = self.scale_tril().permute(1, 0, 2).reshape(n, d * n)
-        projected = (f @ l_all).view(*f.shape[:-1], d, n)
-        return projected.square().sum(-1)
+        if self.variance_dtype != f.dtype:
+            # bf16 inputs with fp32 accumulation (AMX / AVX512-BF16 on CPU, tensor cores on
+            # GPU); the squared norm is then taken in fp32.
+            projected = (f.to(self.variance_dtype) @ l_all.to(self.variance_dtype)).float()
+        else:
+            projected = f @ l_all
+        return torch.linalg.vector_norm(projected.view(*f.shape[:-1], d, n), dim=-1).square()
 
     def _head(self, f_loc: torch.Tensor, f_var: torch.Tensor) -> TanhGaussian:
         loc = f_loc @ self.loc_weights

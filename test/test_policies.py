@@ -1,0 +1,61 @@
+"""Policy numerics: HetStat at initialisation, its fused variance, bf16 precision, activations."""
+
+import math
+
+from csil_ros.core.config import PolicyConfig
+from csil_ros.core.policies import (build_policy, periodic_relu_activation, sin_cos_activation,
+                                    triangle_activation)
+import pytest
+import torch
+
+
+def test_hetstat_at_initialisation_is_the_same_everywhere():
+    torch.manual_seed(0)
+    policy = build_policy(5, 3, PolicyConfig())
+    obs = torch.cat((torch.randn(8, 5), 100 * torch.randn(8, 5)))
+    with torch.no_grad():
+        dist = policy(obs)
+    assert torch.all(dist.loc == 0), 'zero-initialised mean weights give a zero mean'
+    # exp(-5) input scaling keeps even |s| ~ 100 near the common prior-level scale.
+    assert torch.allclose(dist.scale, dist.scale[0].expand_as(dist.scale), atol=0.02)
+
+
+def test_fused_variance_equals_per_dimension_quadratic_forms():
+    torch.manual_seed(1)
+    policy = build_policy(4, 2, PolicyConfig(num_features=16, hidden_sizes=(8,)))
+    with torch.no_grad():
+        policy.scale_tril_raw.normal_(0.0, 0.3)
+    f = torch.randn(7, 16)
+    tril = policy.scale_tril()
+    expected = torch.stack([((f @ tril[d]) ** 2).sum(-1) for d in range(2)], dim=-1)
+    assert torch.allclose(policy.variance(f), expected, rtol=1e-5)
+    assert torch.all(torch.triu(tril[0], diagonal=1) == 0), 'L_d is lower triangular'
+
+
+def test_bf16_variance_stays_close_to_float32():
+    torch.manual_seed(2)
+    policy = build_policy(6, 3, PolicyConfig())
+    with torch.no_grad():
+        policy.scale_tril_raw.normal_(0.0, 0.05)
+        policy.loc_weights.normal_(0.0, 0.5)
+    obs, action = torch.randn(256, 6), torch.rand(256, 3) * 1.8 - 0.9
+    with torch.no_grad():
+        exact = policy(obs)
+        policy.variance_dtype = torch.bfloat16
+        fast = policy(obs)
+    assert torch.allclose(fast.scale, exact.scale, rtol=1e-2)
+    assert (fast.log_prob(action) - exact.log_prob(action)).abs().max() < 0.05
+
+
+@pytest.mark.parametrize('activation', [triangle_activation, sin_cos_activation,
+                                        periodic_relu_activation])
+def test_periodic_activations_are_periodic_and_bounded(activation):
+    x = torch.linspace(-20, 20, 4001)
+    assert torch.allclose(activation(x), activation(x + 2 * math.pi), atol=1e-4)
+    assert activation(x).abs().max() < 2.0
+
+
+def test_triangle_matches_its_definition():
+    x = torch.tensor([0.0, 0.5, math.pi / 2, math.pi, 3 * math.pi / 2, -1.0])
+    tri = torch.tensor([0.0, 0.5, math.pi / 2, 0.0, -math.pi / 2, -1.0])
+    assert torch.allclose(triangle_activation(x), 1.1107207345 * tri, atol=1e-6)
