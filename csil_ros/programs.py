@@ -11,6 +11,9 @@ PROGRAMS = {
     'reference_loop': (
         'reference', 'csil_ros.reference.loop:main',
         'single-process CSIL/BC/SQIL training on a MuJoCo task, no ROS transport'),
+    'import_demos': (
+        'import-demos', 'csil_ros.importer.cli:main',
+        'import demonstrations from rosbags through an interface contract (.safetensors)'),
     'bench': (
         'bench', 'csil_ros.bench.cli:main',
         'benchmarks (learner, ...), JSON as the last line with --json'),

@@ -12,6 +12,8 @@ import sys
 BENCHMARKS = {
     'learner': ('csil_ros.bench.learner',
                 'CSIL and SAC update steps per second and the fraction of the matmul roofline'),
+    'import': ('csil_ros.bench.import_bench',
+               'rosbag import messages/s against a plain rosbags read-and-deserialize loop'),
 }
 
 

@@ -33,6 +33,8 @@ class MessageFeature:
     joints: tuple  # joint names in output order; empty: plain field paths
     scale: tuple  # one factor for all values, or one per value; empty: unscaled
     stamps: str  # 'receive' (bag time) or 'header' (header.stamp) places messages in time
+    rule: str  # alignment rule for this topic (default: the contract's); unused for the action
+    tolerance_s: float  # its tolerance for 'nearest' and 'drop'
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,10 @@ class Contract:
         return found
 
 
+_KIND_NAMES = {str: 'a string', int: 'a number', float: 'a number', bool: 'true or false',
+               list: 'a list'}
+
+
 class _Section:
     """A mapping being validated: typed reads that name the key path, then unknown-key check."""
 
@@ -116,8 +122,8 @@ class _Section:
             return default
         value = self.value[key]
         if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
-            names = ' or '.join(k.__name__ for k in kinds)
-            self.fail(f'must be {names}, got {value!r}', key)
+            names = [_KIND_NAMES[k] for k in kinds if k in _KIND_NAMES]
+            self.fail(f'must be {" or ".join(dict.fromkeys(names))}, got {value!r}', key)
         if check and not check(value):
             self.fail(f'invalid value {value!r}{hint}', key)
         return value
@@ -132,8 +138,8 @@ class _Section:
         if key not in self.value and default is not ...:
             self.used.add(key)
             return default
-        value = self.get(key, (list, str))
-        items = [value] if isinstance(value, str) else list(value)
+        value = self.get(key, (list, str))  # a missing required key fails here
+        items = [value] if isinstance(value, str) else value
         if not items:
             self.fail('must not be empty', key)
         if not all(isinstance(x, str) and x for x in items):
@@ -141,10 +147,12 @@ class _Section:
         return tuple(items)
 
     def numbers(self, key, default=...):
-        if key not in self.value and default is not ...:
-            self.used.add(key)
+        self.used.add(key)
+        if key not in self.value:
+            if default is ...:
+                self.fail('is required', key)
             return default
-        value = self.get(key, (list, int, float))
+        value = self.value[key]
         items = list(value) if isinstance(value, list) else [value]
         if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in items):
             self.fail(f'must be a number or a list of numbers, got {value!r}', key)
@@ -177,19 +185,25 @@ def _msgtype(section, key='type', default=...):
     return '/'.join(parts)
 
 
-def _message_feature(section, name, default_stamps):
+def _message_feature(section, name, alignment, observed=True):
     has_field, has_fields = 'field' in section.value, 'fields' in section.value
     if has_field == has_fields:
         section.fail('needs exactly one of `field` (one path) or `fields` (a list of paths)')
     fields = section.strings('field' if has_field else 'fields')
     joints = section.strings('joints', ())
     scale = section.numbers('scale', ())
+    # Only observations are aligned; the action's own messages are the steps.
+    rule = section.choice('rule', RULES, alignment.rule) if observed else alignment.rule
+    tolerance = (float(section.get('tolerance_s', (int, float), alignment.tolerance_s,
+                                   check=lambda v: v > 0)) if observed
+                 else alignment.tolerance_s)
     return MessageFeature(name=name, topic=_topic(section), msgtype=_msgtype(section),
                           fields=fields, joints=joints, scale=scale,
-                          stamps=section.choice('stamps', STAMPS, default_stamps))
+                          stamps=section.choice('stamps', STAMPS, alignment.stamps),
+                          rule=rule, tolerance_s=tolerance)
 
 
-def _observation(items, source, default_stamps):
+def _observation(items, source, alignment):
     if not isinstance(items, list) or not items:
         raise ContractError(f'contract {source}: observation: must be a non-empty list of '
                             f'features')
@@ -205,7 +219,7 @@ def _observation(items, source, default_stamps):
             section.fail('needs exactly one of `topic` (read a message), `difference: [a, b]` '
                          'or `function: module:callable` (computed from other features)')
         if kinds[0] == 'topic':
-            feature = _message_feature(section, name, default_stamps)
+            feature = _message_feature(section, name, alignment)
         elif kinds[0] == 'difference':
             inputs = section.strings('difference')
             if len(inputs) != 2:
@@ -267,11 +281,11 @@ def contract_from_dict(raw, source='<dict>'):
                                     check=lambda v: v > 0)),
         stamps=align.choice('stamps', STAMPS, 'receive'))
     align.finish()
-    observation = _observation(raw.get('observation'), source, alignment.stamps)
+    observation = _observation(raw.get('observation'), source, alignment)
     if 'action' not in raw:
         top.fail('is required', 'action')
     act = _Section(raw['action'], 'action', source)
-    action = _message_feature(act, 'action', alignment.stamps)
+    action = _message_feature(act, 'action', alignment, observed=False)
     low, high = act.numbers('low'), act.numbers('high')
     try:
         bounds = ActionBounds(low=low, high=high)
@@ -290,9 +304,12 @@ def contract_from_dict(raw, source='<dict>'):
         if seen.setdefault(feature.topic, feature).msgtype != feature.msgtype:
             raise ContractError(f'contract {source}: topic {feature.topic} is declared as '
                                 f'{seen[feature.topic].msgtype} and as {feature.msgtype}')
-        if seen[feature.topic].stamps != feature.stamps:
-            raise ContractError(f'contract {source}: topic {feature.topic} uses both receive '
-                                f'and header stamps; one topic has one time base')
+        first = seen[feature.topic]
+        if (first.stamps, first.rule, first.tolerance_s) != (
+                feature.stamps, feature.rule, feature.tolerance_s):
+            raise ContractError(f'contract {source}: features {first.name} and {feature.name} '
+                                f'read topic {feature.topic} with different stamps, rule or '
+                                f'tolerance_s; one topic is aligned one way')
     return contract
 
 

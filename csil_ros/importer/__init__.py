@@ -1,0 +1,1 @@
+"""Demonstration import from rosbags through an interface contract (csil_ros.contract)."""

@@ -1,0 +1,211 @@
+"""
+Bags + contract -> episodes: resolve topics, decode, vectorise, split, align, check.
+
+Messages are decoded with the typestore built from the bag and vectorised by the contract's
+compiled readers, the same ones the live policy node uses (csil_ros.contract.vectorize).
+"""
+
+import math
+from operator import attrgetter
+
+from csil_ros.contract.schema import ContractError, MessageFeature, normalize_msgtype
+from csil_ros.contract.vectorize import CompiledContract, VectorizeError
+from csil_ros.importer import align
+from csil_ros.importer.episodes import build_episodes
+from csil_ros.importer.reader import Bag, BagError
+from csil_ros.importer.typestores import build_typestore, CdrDecoder
+import numpy as np
+
+_STAMP = attrgetter('header.stamp.sec', 'header.stamp.nanosec')
+
+
+def _resolve(bag, contract):
+    """Map each contract topic to the bag's topic; name what is missing or mistyped."""
+    by_name = {(t if t.startswith('/') else '/' + t): info for t, info in bag.topics.items()}
+    roles = {f.topic: f'observation {f.name}' for f in contract.observation
+             if isinstance(f, MessageFeature)}
+    roles[contract.action.topic] = 'the action'
+    if contract.episodes.topic:
+        roles[contract.episodes.topic] = 'episode delimiting'
+    found = {}
+    for topic, msgtype in contract.topics().items():
+        info = by_name.get(topic)
+        if info is None:
+            raise BagError(f'{bag.path}: the contract reads {topic} ({msgtype}) for '
+                           f'{roles[topic]}, but the bag has no such topic. The bag has: '
+                           f'{bag.describe()}')
+        if normalize_msgtype(info.msgtype) != msgtype:
+            raise BagError(f'{bag.path}: topic {info.name} has type {info.msgtype} in the bag, '
+                           f'but the contract expects {msgtype} (for {roles[topic]})')
+        if info.serialization not in ('cdr', 'ros1'):
+            raise BagError(f'{bag.path}: topic {info.name} uses serialization format '
+                           f'{info.serialization!r}; only CDR (ROS 2) and ROS 1 bags can be read')
+        found[topic] = info
+    return found
+
+
+def _read(bag, wanted, progress):
+    """Return {bag topic: (times, raws)}, lost spans and damage notes from every file."""
+    names = {info.name for info in wanted.values()}
+    raw = {name: ([], []) for name in names}
+    lost, damage, spans = [], [], []
+    for part in bag.read(names, progress):
+        for topic, stamp, data in part.messages:
+            entry = raw[topic]
+            entry[0].append(stamp)
+            entry[1].append(data)
+        times = [stamp for _, stamp, _ in part.messages]
+        spans.append((min(times, default=math.inf), max(times, default=-math.inf), part.lost))
+        damage += [f'{part.path}: {problem}' for problem in part.problems]
+    # A file lost from some point on (or whole) is bounded by its neighbours' messages.
+    for index, (_, _, parts) in enumerate(spans):
+        before = max((s[1] for s in spans[:index]), default=-math.inf)
+        after = min((s[0] for s in spans[index + 1:]), default=math.inf)
+        lost += [(max(a, before) if a == -math.inf else a, min(b, after) if b == math.inf else b)
+                 for a, b in parts]
+    return raw, lost, damage
+
+
+def _check_counts(bag, wanted, raw, lost, report_notes):
+    source = 'metadata.yaml' if bag.kind == 'rosbag2' else 'the storage index'
+    decoded = {}
+    for topic, info in wanted.items():
+        count = len(raw[info.name][0])
+        decoded[topic] = count
+        if count == 0:
+            raise BagError(f'{bag.path}: no messages decoded for {topic} ({source} declares '
+                           f'{info.declared}); nothing to import from this bag')
+        if count < info.declared and not lost:
+            raise BagError(f'{bag.path}: decoded {count} of the {info.declared} messages {source} '
+                           f'declares for {topic}; the storage is truncated or its index is '
+                           f'wrong (re-run with --salvage to import what is intact)')
+        if count != info.declared:
+            report_notes.append(f'{bag.path}: {topic}: decoded {count} messages, {source} '
+                                f'declares {info.declared}')
+    return decoded
+
+
+class _Decoder:
+    """Deserialise a topic's raw messages and vectorise them (the shared contract readers)."""
+
+    def __init__(self, bag, store, salvage):
+        self.bag, self.salvage, self.store = bag, salvage, store
+        self.lost = []  # (time, time) of messages that would not decode (salvage)
+        self.cdr = {}  # topic -> CdrDecoder, for the padding note
+
+    def _function(self, info):
+        name = normalize_msgtype(info.msgtype)
+        if self.bag.kind == 'rosbag1':
+            return lambda data: self.store.deserialize_ros1(data, name)
+        return self.cdr.setdefault(info.name, CdrDecoder(self.store, name))
+
+    def messages(self, info, times, raws):
+        name = normalize_msgtype(info.msgtype)
+        decode = self._function(info)
+        for stamp, data in zip(times, raws):
+            try:
+                yield stamp, decode(data)
+            except Exception as err:  # rosbags raises SerdeError, struct and index errors
+                if not self.salvage:
+                    raise BagError(f'{self.bag.path}: a message on {info.name} at '
+                                   f'{stamp / 1e9:.3f} s does not decode as {name} '
+                                   f'({type(err).__name__}: {err})') from None
+                self.lost.append((stamp, stamp))
+
+    def stream(self, info, times, raws, vectorizer, header):
+        stamps, rows, bad = [], [], {}
+        for stamp, msg in self.messages(info, times, raws):
+            if header:
+                sec, nanosec = _STAMP(msg)
+                stamp = sec * 1_000_000_000 + nanosec
+            try:
+                rows.append(vectorizer(msg))
+            except VectorizeError as err:
+                bad[len(rows)] = str(err)
+                rows.append(np.full(vectorizer.size, np.nan))
+            stamps.append(stamp)
+        stamps = np.asarray(stamps, dtype=np.int64)
+        if header and len(stamps) and not stamps.any():
+            raise BagError(f'{self.bag.path}: every header stamp on {info.name} is zero (its '
+                           f'publisher does not set them); use stamps: receive for it')
+        values = np.stack(rows) if rows else np.zeros((0, vectorizer.size))
+        return align.Stream(stamps, values, bad)
+
+
+def _check_header(store, feature):
+    fields = dict(store.fielddefs[feature.msgtype][1])
+    if feature.stamps == 'header' and 'header' not in fields:
+        raise ContractError(f'{feature.name} ({feature.topic}): stamps: header, but '
+                            f'{feature.msgtype} has no header; use stamps: receive for it')
+    return feature.stamps == 'header'
+
+
+def _windows(contract, decoder, wanted, raw, action, notes):
+    spec = contract.episodes
+    if spec.mode == 'bag':
+        return [align.Window(-math.inf, math.inf, False, 'episode (whole bag)')]
+    if spec.mode == 'gap':
+        return align.gap_windows(action.times, spec.gap_s * 1e9)
+    info = wanted[spec.topic]
+    messages = list(decoder.messages(info, *raw[info.name]))
+    getter = attrgetter(spec.field) if spec.field else (lambda msg: msg)
+    if spec.mode == 'trigger':
+        return align.trigger_windows([t for t, _ in messages])
+    values = [(t, getter(msg)) for t, msg in messages]
+    if spec.mode == 'flag':
+        return align.flag_windows([t for t, _ in values], [bool(v) for _, v in values])
+    events = [(t, *align.parse_event(v, spec)) for t, v in values]
+    return align.event_windows(events, spec, notes)
+
+
+def import_bag(path, contract, report, salvage=False, progress=None):
+    """Import one bag; return (its episodes as transitions_from_episodes takes them, compiled)."""
+    with Bag(path, salvage) as bag:
+        if sum(t.declared for t in bag.topics.values()) == 0 and bag.kind == 'rosbag2':
+            raise BagError(f'{bag.path} is an empty bag: it declares no messages (topics: '
+                           f'{bag.describe()})')
+        wanted = _resolve(bag, contract)
+        store = build_typestore(bag, list(wanted.values()))
+        try:
+            compiled = CompiledContract(contract, store.fielddefs)
+        except ContractError as err:
+            raise ContractError(f'{err} (message definitions from {bag.path})') from None
+        if progress:
+            progress.reset(total=sum(info.declared for info in wanted.values()))
+            progress.set_description(bag.path.name)
+        raw, lost, damage = _read(bag, wanted, progress.update if progress else None)
+        notes = list(bag.notes)
+        decoded = _check_counts(bag, wanted, raw, lost, notes)
+        decoder = _Decoder(bag, store, salvage)
+        features = {f.topic: f for f in contract.observation if isinstance(f, MessageFeature)}
+        features[contract.action.topic] = contract.action
+        streams = {}
+        for topic, feature in features.items():
+            vectorizer = (compiled.action if topic == contract.action.topic
+                          else compiled.observation_topics[topic])
+            streams[topic] = decoder.stream(wanted[topic], *raw[wanted[topic].name], vectorizer,
+                                            _check_header(store, feature))
+        action = streams[contract.action.topic]
+        windows = _windows(contract, decoder, wanted, raw, action, notes)
+        lost += decoder.lost
+        notes += [f'{count} messages on {topic} end in more CDR padding than rosbags accepts '
+                  f'(Fast-CDR, e.g. rclpy serialize_message, pads empty sequences); decoded '
+                  f'with the padding ignored' for topic, count in
+                  ((t, d.padded) for t, d in decoder.cdr.items()) if count]
+    report.bags.append({'path': str(bag.path), 'kind': bag.kind, 'decoded': decoded})
+    report.notes += [n if n.startswith(str(bag.path)) else f'{bag.path}: {n}' for n in notes]
+    report.damage += damage
+    _note_rate(contract, action, bag.path, report)
+    return (build_episodes(contract, compiled, streams, windows, lost, bag.path, report),
+            compiled)
+
+
+def _note_rate(contract, action, path, report):
+    if len(action.times) < 3 or not action.sorted:
+        return
+    interval = float(np.median(np.diff(action.times))) / 1e9
+    if interval > 0 and abs(1.0 / interval - contract.control_rate_hz) > (
+            0.2 * contract.control_rate_hz):
+        report.notes.append(f'{path}: actions on {contract.action.topic} arrive at '
+                            f'{1.0 / interval:.3g} Hz (median interval), but the control rate '
+                            f'in the contract is {contract.control_rate_hz:g} Hz')
