@@ -68,6 +68,9 @@ def test_reset_distribution_stays_in_stated_ranges():
         assert push.PUCK_Y_RANGE[0] <= puck[1] <= push.PUCK_Y_RANGE[1]
         low, high = push.PUSH_DISTANCE_RANGE
         assert low - 1e-6 <= np.linalg.norm(goal - puck) <= high + 1e-6
+        heading = np.arctan2(goal[1] - puck[1], goal[0] - puck[0])
+        assert push.GOAL_HEADING_RANGE[0] - 1e-5 <= heading <= push.GOAL_HEADING_RANGE[1] + 1e-5
+        assert np.linalg.norm(goal) <= push.GOAL_MAX_RADIUS + 1e-6
         assert not info['success']
 
 
