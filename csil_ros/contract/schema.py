@@ -180,7 +180,8 @@ def _msgtype(section, key='type', default=...):
     if not value:
         return value
     parts = normalize_msgtype(value).split('/')
-    if len(parts) != 3 or parts[1] != 'msg' or not all(parts):
+    # srv and action: service and action event topics carry pkg/srv/Name_Event and the like.
+    if len(parts) != 3 or parts[1] not in ('msg', 'srv', 'action') or not all(parts):
         section.fail(f'must be a message type like sensor_msgs/msg/JointState, got {value!r}', key)
     return '/'.join(parts)
 

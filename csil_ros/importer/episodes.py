@@ -72,7 +72,7 @@ class _Builder:
         for start, end in self.lost:
             if start <= times[-1] + self.dt and end >= times[0] - self.dt:
                 raise _Rejected(f'it overlaps data lost to damage ({_span(start)} .. '
-                                f'{_span(end)})')
+                                f'{_span(end)}); skipped')
         queries = np.append(times, min(times[-1] + self.dt, window.end)).astype(np.float64)
         columns, sources, topic_valid, valid = self._observations(window, queries)
         first, stop, hole = align.usable_steps(valid)

@@ -66,9 +66,18 @@ def _read(bag, wanted, progress):
     return raw, lost, damage
 
 
-def _check_counts(bag, wanted, raw, lost, report_notes):
+def _time_text(ns):
+    return f'{ns / 1e9:.3f} s' if math.isfinite(ns) else ('the start' if ns < 0 else 'the end')
+
+
+def _span_text(span):
+    return ' .. '.join(_time_text(t) for t in span)
+
+
+def _check_counts(bag, wanted, raw, lost, notes, damage):
+    """Compare decoded with declared counts: never report success on a silent zero."""
     source = 'metadata.yaml' if bag.kind == 'rosbag2' else 'the storage index'
-    decoded = {}
+    decoded, missing = {}, []
     for topic, info in wanted.items():
         count = len(raw[info.name][0])
         decoded[topic] = count
@@ -79,9 +88,14 @@ def _check_counts(bag, wanted, raw, lost, report_notes):
             raise BagError(f'{bag.path}: decoded {count} of the {info.declared} messages {source} '
                            f'declares for {topic}; the storage is truncated or its index is '
                            f'wrong (re-run with --salvage to import what is intact)')
-        if count != info.declared:
-            report_notes.append(f'{bag.path}: {topic}: decoded {count} messages, {source} '
-                                f'declares {info.declared}')
+        if count < info.declared:
+            missing.append(f'{topic} {info.declared - count} of {info.declared}')
+        elif count > info.declared:
+            notes.append(f'{topic}: decoded {count} messages, {source} declares only '
+                         f'{info.declared}')
+    if lost:
+        damage.append(f'{bag.path}: data lost to damage in {", ".join(map(_span_text, lost))}'
+                      f'; messages not recovered: {", ".join(missing) or "none counted"}')
     return decoded
 
 
@@ -175,7 +189,7 @@ def import_bag(path, contract, report, salvage=False, progress=None):
             progress.set_description(bag.path.name)
         raw, lost, damage = _read(bag, wanted, progress.update if progress else None)
         notes = list(bag.notes)
-        decoded = _check_counts(bag, wanted, raw, lost, notes)
+        decoded = _check_counts(bag, wanted, raw, lost, notes, damage)
         decoder = _Decoder(bag, store, salvage)
         features = {f.topic: f for f in contract.observation if isinstance(f, MessageFeature)}
         features[contract.action.topic] = contract.action

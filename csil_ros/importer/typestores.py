@@ -1,10 +1,13 @@
 """
 Message definitions for decoding a bag: the bag's own where it carries them, else ROS 2 Jazzy's.
 
-Only the types the contract reads are parsed, so a definition rosbags cannot parse on some
-unrelated topic (service events in several rosbag2 test bags) does not stop an import, as it
-stops rosbags' AnyReader. A bag's definition wins over Jazzy's: it is what the bytes were
-written with (ROS 1 headers have a `seq` field, for one).
+A ROS 2 type that Jazzy defines is decoded with Jazzy's definition, unless the bag records a
+different type hash for it (then the bag's own definition, which the bytes were written with);
+types Jazzy lacks come from the bag, and ROS 1 bags always use their own definitions (ROS 1
+headers have a `seq` field, for one). Definitions stored in bags are not always complete: the
+rosbag2 test bag `talker.db3` stores `uint8 level` for rcl_interfaces/msg/Log. Only the types
+the contract reads are parsed, so a definition rosbags cannot parse on some unrelated topic
+(service events in several rosbag2 test bags) does not stop an import, as it stops AnyReader.
 
 CDR from Fast-CDR (rclpy's serialize_message, so any bag written from Python with it) can end
 in padding: its size estimate aligns empty sequences of 8-byte numbers, and the buffer keeps
@@ -61,21 +64,35 @@ def _complete(types, fallback, name):
     return None
 
 
+def _from_bag(topic, problems):
+    """Return the fielddefs parsed from the first usable definition the topic's bag carries."""
+    for conn in topic.connections:
+        if conn.msgdef.format == MessageDefinitionFormat.NONE or not conn.msgdef.data:
+            continue
+        try:
+            return _parse(conn)
+        except (TypesysError, ValueError, AssertionError, IndexError) as err:
+            problems[topic.name] = f'{type(err).__name__}: {" ".join(str(err).split())[:160]}'
+    return None
+
+
 def build_typestore(bag, topics):
     """Return a rosbags typestore that decodes every topic in `topics` (BagTopic objects)."""
+    jazzy_store = get_typestore(Stores.ROS2_JAZZY)
+    jazzy = jazzy_store.fielddefs
     types, problems = {}, {}
     for topic in topics:
-        for conn in topic.connections:
-            if conn.msgdef.format == MessageDefinitionFormat.NONE or not conn.msgdef.data:
-                continue
-            try:
-                types.update(_parse(conn))
-                break
-            except (TypesysError, ValueError, AssertionError, IndexError) as err:
-                problems[topic.name] = f'{type(err).__name__}: {str(err)[:200]}'
-    jazzy = get_typestore(Stores.ROS2_JAZZY).fielddefs
-    for topic in topics:
         name = normalize_msgtype(topic.msgtype)
+        digest = next((c.digest for c in topic.connections if c.digest), '')
+        own = (bag.kind == 'rosbag1' or name not in jazzy
+               or (digest.startswith('RIHS01_') and digest != jazzy_store.hash_rihs01(name)))
+        parsed = _from_bag(topic, problems) if own else None
+        if parsed and name in parsed:
+            for key, value in parsed.items():
+                types.setdefault(key, value)
+            if name in jazzy and bag.kind != 'rosbag1':
+                bag.notes.append(f'{topic.name}: the bag records a different type hash for '
+                                 f"{name} than ROS 2 Jazzy; decoded with the bag's definition")
         missing = _complete(types, jazzy, name)
         if missing == name:
             why = (f'its embedded definition does not parse ({problems[topic.name]})'

@@ -19,10 +19,9 @@ from csil_ros.core.config import learner_config_from_dict, LearnerConfig, METHOD
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.reference import results
-from csil_ros.reference.experts import make_expert
 from csil_ros.reference.rollouts import collect_demonstrations, evaluate
 import numpy as np
-from sim_bridge.tasks import DEFAULT_TASK, make_task, TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, make_expert, make_task, TASK_NAMES
 import torch
 from tqdm import tqdm
 import yaml

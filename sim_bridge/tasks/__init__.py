@@ -8,6 +8,7 @@ gymnasium.Env whose actions are in [-1, 1] and which exposes ``action_bounds``,
 
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.push import PushTask
+from sim_bridge.tasks.push_expert import PushExpert
 
 DEFAULT_TASK = 'push'
 TASK_NAMES = ('push',) + tuple(GYM_IDS)
@@ -29,3 +30,15 @@ def make_task(name: str, seed: int | None = None):
         env.reset(seed=seed)
         env.action_space.seed(seed)
     return env
+
+
+def make_expert(name: str, env):
+    """
+    Return the task's expert (reset(rng), act(obs) -> [-1, 1]^d) for demonstrations.
+
+    Raises ValueError where no expert exists, saying what to pass instead.
+    """
+    if name == 'push':
+        return PushExpert(env.unwrapped)
+    raise ValueError(f'no expert for task {name!r} yet: pass a demonstration set '
+                     f'(csil-ros import-demos) instead')

@@ -48,6 +48,8 @@ _MAKE_KWARGS = {'ant': {'include_cfrc_ext_in_observation': False}}
 class LocomotionTask(gymnasium.Wrapper):
     """Thin wrapper giving a Gymnasium locomotion env the task interface (module docstring)."""
 
+    has_success = False  # scored by (normalised) return
+
     def __init__(self, name):
         """Make the Gymnasium env for task ``name`` ('hopper', 'halfcheetah', ...)."""
         if name not in GYM_IDS:

@@ -115,6 +115,7 @@ class PushTask(gymnasium.Env):
     """Planar arm pushing a puck to a goal; the project's default task (module docstring)."""
 
     metadata = {'render_modes': []}
+    has_success = True  # info['success']; evaluations report a success rate
 
     def __init__(self):
         """Load the MJCF and precompute the addresses that step() reads."""
