@@ -102,14 +102,15 @@ def event(name, episode, **fields):
 
 def push_bag(path, episodes=3, steps=20, storage='mcap', compression=None, seed=0,
              joint_hz=100.0, jitter_s=0.002, terminated=(), nan_in=(), skip_commands_in=(),
-             joint_gap_in=()):
+             joint_gap_in=(), extra=()):
     """
     Write a bag with the push bridge's topics at irregular rates; return the ground truth.
 
     joint_states run at joint_hz (names in a rotating order), puck_pose at 20 Hz, goal_point at
     2 Hz, commands at 20 Hz, each with uniform jitter; an episode_event start/end brackets each
     episode. The truth holds every message as (time, rclpy message) per topic and the episode
-    spans, so tests can recompute what the importer should produce.
+    spans, so tests can recompute what the importer should produce. `extra` holds further
+    (topic, type, time, message or raw bytes) to write.
     """
     rng = np.random.default_rng(seed)
     bag = BagWriter(path, storage, compression)
@@ -154,5 +155,7 @@ def push_bag(path, episodes=3, steps=20, storage='mcap', compression=None, seed=
                 event('end', number, terminated=done, truncated=not done, steps=steps))
         truth['episodes'].append((start, end, done))
         clock = end + SECOND
+    for item in extra:
+        bag.add(*item)
     bag.close()
     return truth
