@@ -101,17 +101,19 @@ class ReferenceRun:
 
     def pretrain(self):
         """Phase 1 (or a given policy), BC evaluation, then Phase 2 for coherent methods."""
+        log = results.PretrainLog(self.run_dir / 'pretrain.csv')
         if self.config.policy:
             self.learner.load_policy(Path(self.config.policy).read_bytes())
         elif self.config.method != 'sac':
-            self.learner.pretrain_policy(progress=self.progress)
+            self.learner.pretrain_policy(progress=self.progress, on_metrics=log.writer('bc'))
         self.bc_level = self._evaluate()
         self._log(f'BC policy: {self._score(self.bc_level)}')
-        if self.config.method == 'bc':
-            return
-        self.learner.start_finetuning()
-        if self.learner.coherent:
-            self.learner.pretrain_critic(progress=self.progress)
+        if self.config.method != 'bc':
+            self.learner.start_finetuning()
+            if self.learner.coherent:
+                self.learner.pretrain_critic(progress=self.progress,
+                                             on_metrics=log.writer('critic_pretrain'))
+        log.close()
 
     def _score(self, evaluation):
         if self.success_task:

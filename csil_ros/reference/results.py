@@ -13,6 +13,33 @@ CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_return_mean', 'eval_return
               'eval_success_rate', 'policy_version')
 
 
+class PretrainLog:
+    """pretrain.csv: phase, step and the loss metrics of Phases 1 and 2 as they are logged."""
+
+    def __init__(self, path: Path):
+        self._handle = open(path, 'w', newline='')
+        self._writer = None
+
+    def writer(self, phase: str):
+        """Return an on_metrics(step, metrics) callback that appends rows for phase."""
+        def write(step, metrics):
+            row = {'phase': phase, 'step': step, **metrics}
+            if self._writer is None:
+                # Both phases' metric names, so one header serves the whole file.
+                names = ['bc_mse', 'bc_nll', 'sq_bellman_error', 'q_mean', 'target_mean',
+                         'critic_action_grad_norm', 'reward_mean']
+                self._writer = csv.DictWriter(self._handle, ['phase', 'step'] + names,
+                                              extrasaction='ignore')
+                self._writer.writeheader()
+            self._writer.writerow(row)
+            self._handle.flush()
+        return write
+
+    def close(self):
+        """Close the file."""
+        self._handle.close()
+
+
 def write_metrics(run_dir: Path, history: list, summary: dict) -> None:
     """Write metrics.csv (one row per evaluation) and metrics.json (summary and rows)."""
     with open(run_dir / 'metrics.csv', 'w', newline='') as handle:

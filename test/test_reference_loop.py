@@ -1,0 +1,67 @@
+"""The single-process reference loop end to end on the push task, at a tiny budget."""
+
+import csv
+import json
+
+from csil_ros.core.data import DemonstrationSet
+from csil_ros.core.serialization import policy_from_bytes
+from csil_ros.reference.loop import main
+import pytest
+
+TINY = [
+    '--task', 'push', '--demo-episodes', '2', '--env-steps', '300', '--eval-every', '150',
+    '--eval-episodes', '2', '--threads', '1', '--no-progress']
+
+
+def _config(tmp_path, method='csil'):
+    path = tmp_path / f'{method}.yaml'
+    path.write_text(
+        f'method: {method}\n'
+        'checkpoint_every: 150\n'
+        'learner:\n'
+        '  policy: {hidden_sizes: [32, 32], num_features: 32}\n'
+        '  critic: {hidden_size: 32}\n'
+        '  bc: {steps: 30, batch_size: 32}\n'
+        '  critic_pretrain: {steps: 10, batch_size: 32}\n'
+        '  replay: {min_online_transitions: 100, online_batch_size: 32, demo_batch_size: 32}\n')
+    return str(path)
+
+
+@pytest.mark.parametrize('method', ['csil', 'sqil'])
+def test_run_folder_holds_metrics_curve_policy_and_demos(tmp_path, method, capsys):
+    run_dir = tmp_path / 'run'
+    assert main(['--config', _config(tmp_path, method), '--run-dir', str(run_dir)] + TINY) == 0
+    summary = json.loads((run_dir / 'metrics.json').read_text())
+    assert summary['env_steps'] == 300 and summary['updates'] == 201
+    assert summary['success_task'] and 0.0 <= summary['bc']['success_rate'] <= 1.0
+    with open(run_dir / 'metrics.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r['env_steps']) for r in rows] == [150, 300]
+    assert (run_dir / 'learning_curve.png').read_bytes()[:4] == b'\x89PNG'
+    _, info = policy_from_bytes((run_dir / 'policy.safetensors').read_bytes())
+    assert info.obs_dim == 16 and info.action_dim == 3
+    assert DemonstrationSet.load(run_dir / 'demos.safetensors').num_episodes == 2
+    with open(run_dir / 'pretrain.csv') as handle:
+        phases = {row['phase'] for row in csv.DictReader(handle)}
+    assert phases == ({'bc', 'critic_pretrain'} if method == 'csil' else {'bc'})
+    assert 'BC:' in capsys.readouterr().out
+
+
+def test_rerun_resumes_instead_of_starting_over(tmp_path, capsys):
+    run_dir, config = tmp_path / 'run', _config(tmp_path)
+    assert main(['--config', config, '--run-dir', str(run_dir)] + TINY) == 0
+    first = json.loads((run_dir / 'metrics.json').read_text())
+    capsys.readouterr()
+    longer = [a if a != '300' else '450' for a in TINY]
+    assert main(['--config', config, '--run-dir', str(run_dir)] + longer) == 0
+    assert 'resumed' in capsys.readouterr().out
+    second = json.loads((run_dir / 'metrics.json').read_text())
+    assert second['env_steps'] == 450 and second['updates'] == first['updates'] + 150
+    assert second['evaluations'][:2] == first['evaluations']
+
+
+def test_bad_config_is_a_clear_error(tmp_path, capsys):
+    path = tmp_path / 'bad.yaml'
+    path.write_text('learner:\n  bc: {stepz: 3}\n')
+    assert main(['--config', str(path)]) == 2
+    assert 'unknown keys in learner.bc' in capsys.readouterr().err
