@@ -14,6 +14,9 @@ PROGRAMS = {
     'import_demos': (
         'import-demos', 'csil_ros.importer.cli:main',
         'import demonstrations from rosbags through an interface contract (.safetensors)'),
+    'train_expert': (
+        'train-expert', 'sim_bridge.expert_training:main',
+        'train a SAC expert for a locomotion task (resumable), weights + returns to JSON'),
     'bench': (
         'bench', 'csil_ros.bench.cli:main',
         'benchmarks (learner, ...), JSON as the last line with --json'),

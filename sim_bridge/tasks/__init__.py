@@ -6,11 +6,15 @@ gymnasium.Env whose actions are in [-1, 1] and which exposes ``action_bounds``,
 ``joint_names``, ``max_episode_steps``, ``control_rate_hz`` and ``robot_state()``.
 """
 
+from pathlib import Path
+
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
+from sim_bridge.tasks.policy_expert import PolicyExpert
 from sim_bridge.tasks.push import PushTask
 from sim_bridge.tasks.push_expert import PushExpert
 
 DEFAULT_TASK = 'push'
+EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
 TASK_NAMES = ('push',) + tuple(GYM_IDS)
 
 
@@ -40,5 +44,9 @@ def make_expert(name: str, env):
     """
     if name == 'push':
         return PushExpert(env.unwrapped)
-    raise ValueError(f'no expert for task {name!r} yet: pass a demonstration set '
-                     f'(csil-ros import-demos) instead')
+    weights = EXPERT_DIR / f'{name}.safetensors'
+    if name in GYM_IDS and weights.is_file():
+        return PolicyExpert(weights.read_bytes())
+    raise ValueError(f'no expert for task {name!r} yet (no {weights}): train one with '
+                     f'`csil-ros train-expert --task {name}`, or pass a demonstration set '
+                     f'(csil-ros import-demos)')

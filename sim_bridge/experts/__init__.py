@@ -1,0 +1,1 @@
+"""Trained SAC experts for the locomotion tasks: weights (safetensors) and evaluated returns."""
