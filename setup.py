@@ -19,11 +19,19 @@ console_scripts = [
 console_scripts.append('csil-ros = csil_ros.cli:main')
 
 
-def config_files():
-    """Return every plain file in config/ (relative), so new configs install without edits here."""
-    return sorted(
-        path for path in glob('config/*')
-        if os.path.isfile(path) and not os.path.basename(path).startswith('.'))
+def config_data_files():
+    """
+    Return data_files entries installing config/ and its subfolders into share/csil_ros.
+
+    Every plain file is taken (relative paths), so new configs install without edits here;
+    config/contracts/push.yaml lands in share/csil_ros/config/contracts/.
+    """
+    entries = {}
+    for path in sorted(glob('config/**/*', recursive=True)):
+        if os.path.isfile(path) and not os.path.basename(path).startswith('.'):
+            entries.setdefault(os.path.dirname(path), []).append(path)
+    return [(os.path.join('share', package_name, folder), files)
+            for folder, files in sorted(entries.items())]
 
 
 setup(
@@ -43,8 +51,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', config_files()),
-    ],
+    ] + config_data_files(),
     # As in ros2/examples: the real dependencies are rosdep keys in package.xml and exact pins
     # in requirements.txt; listing torch here could make pip fetch a CUDA build.
     install_requires=['setuptools'],

@@ -110,9 +110,11 @@ def test_share_and_index_files_are_installed(workspace):
     ws, prefix, _ = workspace
     assert (prefix / 'share' / PACKAGE / 'package.xml').is_file()
     assert (prefix / 'share/ament_index/resource_index/packages' / PACKAGE).is_file()
-    # Everything in config/ is installed, and nothing else lands there.
-    assert _file_names(prefix / 'share' / PACKAGE / 'config') == \
-        _file_names(ws / 'src' / PACKAGE / 'config')
+    # Everything in config/ and its subfolders (contracts/) is installed, nothing else.
+    source_config = ws / 'src' / PACKAGE / 'config'
+    for folder in [source_config] + [p for p in source_config.rglob('*') if p.is_dir()]:
+        installed = prefix / 'share' / PACKAGE / 'config' / folder.relative_to(source_config)
+        assert _file_names(installed) == _file_names(folder), folder
 
 
 def test_package_data_is_installed(workspace):
