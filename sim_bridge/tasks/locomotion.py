@@ -133,7 +133,8 @@ class LocomotionTask(gymnasium.Wrapper):
 
 def _addresses(model, joint, positions):
     """Return the qpos (or qvel) addresses of one joint."""
-    sizes = {mujoco.mjtJoint.mjJNT_FREE: (7, 6), mujoco.mjtJoint.mjJNT_BALL: (4, 3)}
-    nq, nv = sizes.get(model.jnt_type[joint], (1, 1))
+    # int keys: model.jnt_type holds numpy ints, which never equal the pybind enum as dict keys.
+    sizes = {int(mujoco.mjtJoint.mjJNT_FREE): (7, 6), int(mujoco.mjtJoint.mjJNT_BALL): (4, 3)}
+    nq, nv = sizes.get(int(model.jnt_type[joint]), (1, 1))
     start = model.jnt_qposadr[joint] if positions else model.jnt_dofadr[joint]
     return np.arange(start, start + (nq if positions else nv))
