@@ -23,6 +23,7 @@ def save_checkpoint(path, state: dict) -> Path:
             torch.save(state, handle)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide run folders from their other users
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
