@@ -114,8 +114,8 @@ def test_split_bags_and_folders_without_metadata_decode_every_message(tmp_path, 
         wanted = set(opened.topics)
         counts = {}
         for part in opened.read(wanted):
-            for topic, _, _ in part.messages:
-                counts[topic] = counts.get(topic, 0) + 1
+            for topic, (times, _) in part.messages.items():
+                counts[topic] = counts.get(topic, 0) + len(times)
         assert counts == {name: info.declared for name, info in opened.topics.items()}
         assert sum(counts.values()) == total
         assert ('no metadata.yaml' in ' '.join(opened.notes)) == ('multiple_files' in relative)

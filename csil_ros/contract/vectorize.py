@@ -59,35 +59,52 @@ def _array_op(leaf, offset, where):
     return op
 
 
-def _joint_op(feature, offset, where):
-    """Pick named joints from name-indexed arrays, whatever order the message lists them in."""
-    getters = [attrgetter(f) for f in feature.fields]
-    joints, count, cache = feature.joints, len(feature.joints), {}
+class _JointReader:
+    """
+    Pick named joints from name-indexed arrays, whatever order the message lists them in.
 
-    def index_of(names):
+    One reader serves every feature of a topic with the same joint list (positions and
+    velocities, say), so the names are matched once per message; the match is remembered per
+    name order, and when the message already lists exactly the contract's joints in order the
+    arrays are copied without an index.
+    """
+
+    def __init__(self, joints, where):
+        self.joints, self.where = joints, where
+        self.targets = []  # (field name, getter, offset in the topic vector)
+        self.cache = {}  # tuple of names -> index array, or None for "already in order"
+
+    def add(self, fields, offset):
+        for field in fields:
+            self.targets.append((field, attrgetter(field), offset))
+            offset += len(self.joints)
+        return offset
+
+    def _index(self, names):
         position = {name: i for i, name in enumerate(names)}
-        missing = [j for j in joints if j not in position]
+        missing = [j for j in self.joints if j not in position]
         if missing:
-            raise VectorizeError(f'{where}: joint {missing[0]!r} is not in the message (it '
+            raise VectorizeError(f'{self.where}: joint {missing[0]!r} is not in the message (it '
                                  f'names {", ".join(names) or "no joints"})')
-        if len(cache) >= _JOINT_CACHE_LIMIT:
-            cache.clear()
-        return np.array([position[j] for j in joints], dtype=np.intp)
+        if len(self.cache) >= _JOINT_CACHE_LIMIT:
+            self.cache.clear()
+        if names == self.joints:
+            return None
+        return np.array([position[j] for j in self.joints], dtype=np.intp)
 
-    def op(msg, out):
+    def __call__(self, msg, out):
         names = tuple(msg.name)
-        index = cache.get(names)
-        if index is None:
-            index = cache[names] = index_of(names)
-        start = offset
-        for field, get in zip(feature.fields, getters):
+        try:
+            index = self.cache[names]
+        except KeyError:
+            index = self.cache[names] = self._index(names)
+        count = len(self.joints)
+        for field, get, offset in self.targets:
             values = np.asarray(get(msg), dtype=np.float64)
             if len(values) != len(names):
-                raise VectorizeError(f'{where}: {field} has {len(values)} values for '
+                raise VectorizeError(f'{self.where}: {field} has {len(values)} values for '
                                      f'{len(names)} joint names')
-            out[start:start + count] = values[index]
-            start += count
-    return op
+            out[offset:offset + count] = values if index is None else values[index]
 
 
 class TopicVectorizer:
@@ -97,6 +114,7 @@ class TopicVectorizer:
         """Compile `features` (MessageFeature, all on `topic`) against the type definitions."""
         self.topic, self.msgtype = topic, msgtype
         self.slices, self.labels, self._ops = {}, [], []
+        joint_readers = {}  # joint list -> the _JointReader shared by its features
         scale, offset = [], 0
         for feature in features:
             where = f'{feature.name} ({topic}, {msgtype})'
@@ -104,8 +122,10 @@ class TopicVectorizer:
             try:
                 if feature.joints:
                     joint_leaves(fielddefs, msgtype, feature.fields, where)
-                    self._ops.append(_joint_op(feature, offset, where))
-                    offset += len(feature.joints) * len(feature.fields)
+                    if feature.joints not in joint_readers:
+                        joint_readers[feature.joints] = _JointReader(feature.joints, where)
+                        self._ops.append(joint_readers[feature.joints])
+                    offset = joint_readers[feature.joints].add(feature.fields, offset)
                     self.labels += [f'{feature.name}/{f}.{j}' for f in feature.fields
                                     for j in feature.joints]
                 else:
@@ -141,9 +161,15 @@ class TopicVectorizer:
             offset += len(pending)
         return offset
 
-    def __call__(self, msg):
-        """Return this topic's values from one message (rclpy, rosbags or any attributes)."""
-        out = np.empty(self.size, dtype=np.float64)
+    def __call__(self, msg, out=None):
+        """
+        Return this topic's values from one message (rclpy, rosbags or any attributes).
+
+        `out`, a float64 row of this vectorizer's size, is filled instead of a new array (the
+        importer writes straight into its per-topic matrix).
+        """
+        if out is None:
+            out = np.empty(self.size, dtype=np.float64)
         for op in self._ops:
             op(msg, out)
         if self._scale is not None:

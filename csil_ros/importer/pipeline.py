@@ -50,12 +50,13 @@ def _read(bag, wanted, progress):
     raw = {name: ([], []) for name in names}
     lost, damage, spans = [], [], []
     for part in bag.read(names, progress):
-        for topic, stamp, data in part.messages:
-            entry = raw[topic]
-            entry[0].append(stamp)
-            entry[1].append(data)
-        times = [stamp for _, stamp, _ in part.messages]
-        spans.append((min(times, default=math.inf), max(times, default=-math.inf), part.lost))
+        first, last = math.inf, -math.inf
+        for topic, (times, data) in part.messages.items():
+            raw[topic][0].extend(times)
+            raw[topic][1].extend(data)
+            if times:
+                first, last = min(first, min(times)), max(last, max(times))
+        spans.append((first, last, part.lost))
         damage += [f'{part.path}: {problem}' for problem in part.problems]
     # A file lost from some point on (or whole) is bounded by its neighbours' messages.
     for index, (_, _, parts) in enumerate(spans):
@@ -113,36 +114,47 @@ class _Decoder:
             return lambda data: self.store.deserialize_ros1(data, name)
         return self.cdr.setdefault(info.name, CdrDecoder(self.store, name))
 
+    def _undecodable(self, info, stamp, err):
+        if not self.salvage:
+            raise BagError(f'{self.bag.path}: a message on {info.name} at {stamp / 1e9:.3f} s '
+                           f'does not decode as {normalize_msgtype(info.msgtype)} '
+                           f'({type(err).__name__}: {err})') from None
+        self.lost.append((stamp, stamp))
+
     def messages(self, info, times, raws):
-        name = normalize_msgtype(info.msgtype)
+        """Yield (time, message) for the episode topic; undecodable ones are lost or fatal."""
         decode = self._function(info)
         for stamp, data in zip(times, raws):
             try:
                 yield stamp, decode(data)
             except Exception as err:  # rosbags raises SerdeError, struct and index errors
-                if not self.salvage:
-                    raise BagError(f'{self.bag.path}: a message on {info.name} at '
-                                   f'{stamp / 1e9:.3f} s does not decode as {name} '
-                                   f'({type(err).__name__}: {err})') from None
-                self.lost.append((stamp, stamp))
+                self._undecodable(info, stamp, err)
 
     def stream(self, info, times, raws, vectorizer, header):
-        stamps, rows, bad = [], [], {}
-        for stamp, msg in self.messages(info, times, raws):
+        """Decode and vectorise one topic: the hot loop of an import."""
+        bad, decode = {}, self._function(info)
+        values = np.empty((len(raws), vectorizer.size), dtype=np.float64)
+        stamps = [] if header else times
+        for row, (stamp, data) in enumerate(zip(times, raws)):
+            try:
+                msg = decode(data)
+            except Exception as err:  # rosbags raises SerdeError, struct and index errors
+                self._undecodable(info, stamp, err)
+                if header:
+                    stamps.append(stamp)
+                values[row], bad[row] = np.nan, 'it does not decode'
+                continue
             if header:
                 sec, nanosec = _STAMP(msg)
-                stamp = sec * 1_000_000_000 + nanosec
+                stamps.append(sec * 1_000_000_000 + nanosec)
             try:
-                rows.append(vectorizer(msg))
+                vectorizer(msg, values[row])
             except VectorizeError as err:
-                bad[len(rows)] = str(err)
-                rows.append(np.full(vectorizer.size, np.nan))
-            stamps.append(stamp)
+                values[row], bad[row] = np.nan, str(err)
         stamps = np.asarray(stamps, dtype=np.int64)
         if header and len(stamps) and not stamps.any():
             raise BagError(f'{self.bag.path}: every header stamp on {info.name} is zero (its '
                            f'publisher does not set them); use stamps: receive for it')
-        values = np.stack(rows) if rows else np.zeros((0, vectorizer.size))
         return align.Stream(stamps, values, bad)
 
 

@@ -63,7 +63,7 @@ class FileRead:
     """Raw messages of the wanted topics from one storage file."""
 
     path: Path  # the storage file
-    messages: list  # (topic, log time ns, raw bytes), in file order
+    messages: dict  # topic -> (log times ns, raw bytes): two lists, in file order
     lost: list  # (start ns, end ns) spans lost to damage; empty for an intact file
     problems: list  # what was wrong with the file, for the report
 
@@ -267,10 +267,13 @@ class Bag:
                 else:
                     yield FileRead(storage.path, messages, [], [])
                     continue
-            messages = [(c.topic, t, raw) for c, t, raw in storage.salvaged.messages
-                        if c.topic in wanted]
+            messages = {topic: ([], []) for topic in wanted}
+            for conn, stamp, raw in storage.salvaged.messages:
+                if conn.topic in messages:
+                    messages[conn.topic][0].append(stamp)
+                    messages[conn.topic][1].append(raw)
             if progress:
-                progress(len(messages))
+                progress(sum(len(times) for times, _ in messages.values()))
             yield FileRead(storage.path, messages, storage.salvaged.lost,
                            [storage.problem] + storage.salvaged.problems)
 
@@ -283,14 +286,18 @@ class Bag:
                                f'{conn.ext.serialization_format!r}; only CDR (ROS 2) can be read')
 
     def _read_file(self, storage, wanted, progress):
+        messages = {topic: ([], []) for topic in wanted}
         conns = [c for c in storage.reader.connections if c.topic in wanted]
         if not conns:
-            return []
+            return messages
+        # Plain lists of ints and bytes: no per-message tuple for the garbage collector to scan.
+        sinks = {c.id: (messages[c.topic][0].append, messages[c.topic][1].append) for c in conns}
         decompress = zstd.decompress if self.message_compression else None
-        messages, count = [], 0
-        append = messages.append
+        count = 0
         for conn, stamp, raw in storage.reader.messages(conns):
-            append((conn.topic, stamp, decompress(raw) if decompress else raw))
+            add_time, add_raw = sinks[conn.id]
+            add_time(stamp)
+            add_raw(decompress(raw) if decompress else raw)
             count += 1
             if progress and count == _PROGRESS_EVERY:
                 progress(count)
