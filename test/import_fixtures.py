@@ -102,7 +102,7 @@ def event(name, episode, **fields):
 
 def push_bag(path, episodes=3, steps=20, storage='mcap', compression=None, seed=0,
              joint_hz=100.0, jitter_s=0.002, terminated=(), nan_in=(), skip_commands_in=(),
-             joint_gap_in=(), extra=()):
+             joint_gap_in=(), extra=(), start_s=1000):
     """
     Write a bag with the push bridge's topics at irregular rates; return the ground truth.
 
@@ -116,7 +116,7 @@ def push_bag(path, episodes=3, steps=20, storage='mcap', compression=None, seed=
     bag = BagWriter(path, storage, compression)
     truth = {'joint_states': [], 'puck_pose': [], 'goal_point': [], 'command': [],
              'episodes': []}
-    clock = 1_000 * SECOND
+    clock = start_s * SECOND
 
     def jitter():
         return int(rng.uniform(-jitter_s, jitter_s) * SECOND)

@@ -36,6 +36,18 @@ def test_push_contract_loads_with_the_documented_layout():
     assert contract.episodes.mode == 'event' and contract.episodes.terminal_key == 'terminated'
 
 
+def test_example_contract_loads_and_compiles():
+    contract = load_contract(PUSH_CONTRACT.parent / 'example_arm.yaml')
+    compiled = compile_contract(contract)
+    assert compiled.size == 13 and compiled.action.labels == [
+        'action/velocity.shoulder', 'action/velocity.elbow']
+    rules = {f.topic: (f.rule, f.stamps) for f in contract.observation
+             if isinstance(f, MessageFeature)}
+    assert rules['/imu/data'] == ('nearest', 'header')
+    assert rules['/tracker/object_pose'] == ('drop', 'header')
+    assert contract.action.stamps == 'receive' and contract.episodes.mode == 'flag'
+
+
 def edited(change):
     raw = copy.deepcopy(push_raw())
     change(raw)

@@ -131,7 +131,7 @@ def test_header_stamps_and_stamps_that_go_backwards(tmp_path, capsys):
                      tmp_path / 'o.safetensors')
     assert rc == 0 and '1 episodes, 7 transitions' in out
     assert ('episode (trigger 15.000 s) (7 steps) rejected: /joints: header stamps go backwards '
-            'at 15.097 s (after 15.187 s)') in out
+            'at 15.097 s (after 15.187 s, in the order received)') in out
     data = DemonstrationSet.load(tmp_path / 'o.safetensors')
     # With header stamps (3 ms early) the command at 50 ms reads the sample received at 50 ms.
     np.testing.assert_array_equal(data.observation[:, 0], [5, 10, 15, 20, 25, 30, 35])
@@ -180,3 +180,50 @@ def test_gap_flag_and_bag_episode_modes(tmp_path, capsys):
     first = results['gap'].observation[:3]
     np.testing.assert_array_equal(first, [[20, 0, 0, 0], [21, 1, 0, -1], [22, 2, 0, -2]])
     np.testing.assert_allclose(results['gap'].action[:3, 0], [-1.0, -0.9, -0.8])
+
+
+def split_bag(tmp_path, storage):
+    """Join two recordings into one rosbag2 folder split over two storage files."""
+    truths = [push_bag(tmp_path / f'part{i}', episodes=2, steps=10, storage=storage, seed=i,
+                       start_s=1000 + 10 * i) for i in range(2)]
+    folder = tmp_path / 'split'
+    folder.mkdir()
+    infos = []
+    for i in range(2):
+        part = tmp_path / f'part{i}'
+        storage_file = next(p for p in part.iterdir() if p.name != 'metadata.yaml')
+        storage_file.rename(folder / f'split_{i}{storage_file.suffix}')
+        infos.append(yaml.safe_load((part / 'metadata.yaml').read_text())[
+            'rosbag2_bagfile_information'])
+    joined = dict(infos[0])
+    joined['relative_file_paths'] = sorted(p.name for p in folder.iterdir())
+    joined['files'] = [dict(info['files'][0], path=name)
+                       for info, name in zip(infos, joined['relative_file_paths'])]
+    joined['message_count'] = sum(info['message_count'] for info in infos)
+    counts = {}
+    for info in infos:
+        for topic in info['topics_with_message_count']:
+            counts[topic['topic_metadata']['name']] = counts.get(
+                topic['topic_metadata']['name'], 0) + topic['message_count']
+    for topic in joined['topics_with_message_count']:
+        topic['message_count'] = counts[topic['topic_metadata']['name']]
+    (folder / 'metadata.yaml').write_text(yaml.safe_dump(
+        {'rosbag2_bagfile_information': joined}))
+    return folder, truths
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_split_bag_and_the_same_files_without_metadata(tmp_path, capsys, storage):
+    folder, _ = split_bag(tmp_path, storage)
+    contract = ('--contract', PUSH_CONTRACT)
+    rc, out, err = run(capsys, folder, *contract, '-o', tmp_path / 'a.safetensors')
+    assert rc == 0, err
+    assert '4 episodes, 40 transitions' in out and '(rosbag2)' in out
+    (folder / 'metadata.yaml').unlink()
+    rc, out, err = run(capsys, folder, *contract, '-o', tmp_path / 'b.safetensors')
+    assert rc == 0, err
+    assert '4 episodes, 40 transitions' in out
+    assert 'has no metadata.yaml; message counts come from the storage files themselves' in out
+    first, second = (DemonstrationSet.load(tmp_path / f'{x}.safetensors') for x in 'ab')
+    np.testing.assert_array_equal(first.observation, second.observation)
+    np.testing.assert_array_equal(first.action, second.action)

@@ -140,7 +140,7 @@ def window_rows(stream, window):
     if len(back):
         at = rows[back[0] + 1]
         return rows, (f'header stamps go backwards at {_seconds(stream.times[at])} (after '
-                      f'{_seconds(stream.times[rows[back[0]]])})')
+                      f'{_seconds(stream.times[rows[back[0]]])}, in the order received)')
     return rows, ''
 
 

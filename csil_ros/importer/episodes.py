@@ -121,10 +121,11 @@ class _Builder:
 def build_episodes(contract, compiled, streams, windows, lost, bag_path, report):
     """Return the episodes of one bag that pass every check; record the others in `report`."""
     builder = _Builder(contract, compiled, streams, lost)
-    episodes, inside = [], 0
+    episodes = []
+    inside = np.zeros(len(builder.action.times), dtype=bool)
     for window in windows:
         rows, _ = align.window_rows(builder.action, window)
-        inside += len(rows)
+        inside[rows] = True
         try:
             observations, physical, complete, steps = builder.build(window)
         except _Rejected as err:
@@ -138,7 +139,7 @@ def build_episodes(contract, compiled, streams, windows, lost, bag_path, report)
                          'terminal': terminal, 'truncated': not terminal})
         report.kept.append({'bag': str(bag_path), 'episode': window.label, 'steps': steps,
                             'terminal': terminal, 'event': _json_safe(window.info)})
-    report.outside += len(builder.action.times) - inside
+    report.outside += int(np.sum(~inside))
     for reason, steps in builder.trimmed.items():
         report.trimmed[reason] += steps
     return episodes

@@ -58,6 +58,13 @@ def _read(bag, wanted, progress):
                 first, last = min(first, min(times)), max(last, max(times))
         spans.append((first, last, part.lost))
         damage += [f'{part.path}: {problem}' for problem in part.problems]
+    # Storage files of one recording may overlap in time (or be listed out of order): put each
+    # topic in receive-time order, which the recorder defines. A stable sort keeps equal times.
+    for times, data in raw.values():
+        if any(b < a for a, b in zip(times, times[1:])):
+            order = np.argsort(np.asarray(times, dtype=np.int64), kind='stable')
+            times[:] = [times[i] for i in order]
+            data[:] = [data[i] for i in order]
     # A file lost from some point on (or whole) is bounded by its neighbours' messages.
     for index, (_, _, parts) in enumerate(spans):
         before = max((s[1] for s in spans[:index]), default=-math.inf)
