@@ -5,6 +5,7 @@ import copy
 from csil_ros.contract import compile_contract, contract_from_dict, ContractError, load_contract
 from csil_ros.contract.schema import DerivedFeature, MessageFeature
 from import_fixtures import PUSH_CONTRACT
+import numpy as np
 import pytest
 import yaml
 
@@ -135,13 +136,20 @@ def test_relative_topics_get_a_leading_slash_and_old_type_names_are_normalised()
      'derived feature fingertip: cannot load sim_bridge.tasks.push:no_such_thing'),
     (lambda r: r['observation'][6].update(difference=['goal', 'joint_position']),
      'derived feature goal_from_puck: goal has 2 values and joint_position has 3'),
+    (lambda r: r['observation'][2].update(function='json:loads'),
+     'derived feature fingertip: json:loads failed: TypeError'),
+    (lambda r: r['observation'][2].update(function='math:pi'),
+     'derived feature fingertip: math:pi is not callable'),
     (lambda r: r['observation'][3].update(fields=['pose.position.x[', 'x']),
      'is not a field name with an optional [index]'),
 ])
 def test_fields_are_checked_against_the_message_definitions(change, expected):
     contract = contract_from_dict(edited(change), 'push-edited.yaml')
     with pytest.raises(ContractError) as error:
-        compile_contract(contract)
+        compiled = compile_contract(contract)
+        # Some problems show only when a derived feature first runs.
+        compiled.assemble({t: np.zeros((1, v.size)) for t, v in
+                           compiled.observation_topics.items()})
     assert expected in str(error.value)
 
 

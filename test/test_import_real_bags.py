@@ -187,6 +187,7 @@ def test_silent_zero_bags_never_succeed_on_zero(tmp_path, capsys, relative, spec
     data = DemonstrationSet.load(tmp_path / 'out.safetensors')
     report = data.metadata['drop_report']['bags'][0]
     assert sum(report['decoded'].values()) > 0 and len(data.observation) == transitions
+    assert data.obs_dim == 3 and data.action_dim == 1  # one topic is observation and action
 
 
 def one_topic(topic, msgtype, fields, action_field, low, high, rate):
@@ -227,3 +228,9 @@ def test_bag_definitions_old_type_names_and_single_storage_files(tmp_path, capsy
         return
     assert rc == 0, err
     assert f'1 episodes, {transitions} transitions' in out
+    data = DemonstrationSet.load(tmp_path / 'out.safetensors')
+    expected = {id(ARRAYS): ['x/float64_values[0]', 'x/float64_values[1]', 'x/float64_values[2]',
+                             'x/int32_values[1]'],
+                id(SEEK): ['x/int32_value', 'x/float64_value'],
+                id(PARAMETERS): ['x/stamp.sec', 'x/stamp.nanosec']}[id(spec)]
+    assert data.metadata['observation_labels'] == expected and data.obs_dim == len(expected)

@@ -34,7 +34,6 @@ class Leaf:
     chain: str  # dotted attribute chain, as operator.attrgetter takes it
     index: object  # None (scalar), an int, or a slice with concrete start/stop/step
     size: int  # number of values this leaf contributes
-    bounded: bool  # True when the source length is fixed by the type (array, not sequence)
     labels: tuple  # one readable name per value, e.g. ('data[0]', 'data[1]')
 
 
@@ -110,11 +109,11 @@ def _expand(fielddefs, msgtype, chain, path):
         if kind == Nodetype.NAME:
             leaves.extend(_expand(fielddefs, detail, sub, path))
         elif kind == Nodetype.BASE and detail[0] in NUMERIC:
-            leaves.append(Leaf(sub, None, 1, True, (sub,)))
+            leaves.append(Leaf(sub, None, 1, (sub,)))
         elif (kind == Nodetype.ARRAY and detail[0][0] == Nodetype.BASE
               and detail[0][1][0] in NUMERIC):
             whole = slice(0, detail[1], 1)
-            leaves.append(Leaf(sub, whole, detail[1], True, _element_labels(sub, whole)))
+            leaves.append(Leaf(sub, whole, detail[1], _element_labels(sub, whole)))
         else:
             raise SelectorError(
                 f'field path {path!r} expands to {sub!r}, which is not numeric (or is a '
@@ -157,7 +156,7 @@ def compile_path(fielddefs, msgtype, path):
             raise SelectorError(f'field path {path!r}: {dotted} is a {detail[0]}, not a number')
         if subscript is not None:
             raise SelectorError(f'field path {path!r}: {dotted} is a scalar, not an array')
-        return [Leaf(dotted, None, 1, True, (dotted,))]
+        return [Leaf(dotted, None, 1, (dotted,))]
     (element_kind, element), length = detail
     if element_kind != Nodetype.BASE or element[0] not in NUMERIC:
         raise SelectorError(f'field path {path!r}: {dotted} is not an array of numbers')
@@ -169,7 +168,7 @@ def compile_path(fielddefs, msgtype, path):
                 f'elements to use, e.g. {dotted}[0:3] or {dotted}[0]')
         subscript = f'0:{fixed}'
     index, size = _subscript(subscript, fixed, path)
-    return [Leaf(dotted, index, size, fixed is not None, _element_labels(dotted, index))]
+    return [Leaf(dotted, index, size, _element_labels(dotted, index))]
 
 
 def joint_leaves(fielddefs, msgtype, fields, path_for_errors):

@@ -9,6 +9,7 @@ The format is documented in config/contracts/README.md.
 from dataclasses import dataclass
 from pathlib import Path
 
+from csil_ros.contract.validation import ContractError, Section
 from csil_ros.core.spaces import ActionBounds
 import yaml
 
@@ -16,10 +17,6 @@ CONTRACT_FORMAT = 'csil_ros.contract/1'
 RULES = ('hold', 'nearest', 'drop')
 STAMPS = ('receive', 'header')
 EPISODE_MODES = ('event', 'flag', 'trigger', 'gap', 'bag')
-
-
-class ContractError(ValueError):
-    """An invalid contract; the message names the file and the offending key."""
 
 
 @dataclass(frozen=True)
@@ -97,73 +94,6 @@ class Contract:
         return found
 
 
-_KIND_NAMES = {str: 'a string', int: 'a number', float: 'a number', bool: 'true or false',
-               list: 'a list'}
-
-
-class _Section:
-    """A mapping being validated: typed reads that name the key path, then unknown-key check."""
-
-    def __init__(self, value, where, source):
-        self.where, self.source = where, source
-        if not isinstance(value, dict):
-            self.fail(f'must be a mapping, got {type(value).__name__}')
-        self.value, self.used = value, set()
-
-    def fail(self, text, key=None):
-        path = f'{self.where}.{key}' if key and self.where else (key or self.where or 'top level')
-        raise ContractError(f'contract {self.source}: {path}: {text}')
-
-    def get(self, key, kinds, default=..., check=None, hint=''):
-        self.used.add(key)
-        if key not in self.value:
-            if default is ...:
-                self.fail(f'is required{hint}', key)
-            return default
-        value = self.value[key]
-        if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
-            names = [_KIND_NAMES[k] for k in kinds if k in _KIND_NAMES]
-            self.fail(f'must be {" or ".join(dict.fromkeys(names))}, got {value!r}', key)
-        if check and not check(value):
-            self.fail(f'invalid value {value!r}{hint}', key)
-        return value
-
-    def choice(self, key, options, default=...):
-        value = self.get(key, (str,), default)
-        if value not in options:
-            self.fail(f'must be one of {", ".join(options)}, got {value!r}', key)
-        return value
-
-    def strings(self, key, default=...):
-        if key not in self.value and default is not ...:
-            self.used.add(key)
-            return default
-        value = self.get(key, (list, str))  # a missing required key fails here
-        items = [value] if isinstance(value, str) else value
-        if not items:
-            self.fail('must not be empty', key)
-        if not all(isinstance(x, str) and x for x in items):
-            self.fail(f'must be a list of non-empty strings, got {value!r}', key)
-        return tuple(items)
-
-    def numbers(self, key, default=...):
-        self.used.add(key)
-        if key not in self.value:
-            if default is ...:
-                self.fail('is required', key)
-            return default
-        value = self.value[key]
-        items = list(value) if isinstance(value, list) else [value]
-        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in items):
-            self.fail(f'must be a number or a list of numbers, got {value!r}', key)
-        return tuple(float(x) for x in items)
-
-    def finish(self):
-        unknown = sorted(set(self.value) - self.used, key=str)
-        if unknown:
-            self.fail(f'unknown key {unknown[0]!r} (known keys: {", ".join(sorted(self.used))})')
-
-
 def _topic(section, key='topic', default=...):
     name = section.get(key, (str,), default, check=lambda v: v.strip() and ' ' not in v)
     return name if not name or name.startswith('/') else '/' + name
@@ -210,7 +140,7 @@ def _observation(items, source, alignment):
                             f'features')
     features, names = [], set()
     for index, item in enumerate(items):
-        section = _Section(item, f'observation[{index}]', source)
+        section = Section(item, f'observation[{index}]', source)
         name = section.get('name', (str,), check=str.isidentifier,
                            hint=' (a Python-identifier-like label such as joint_position)')
         if name in names:
@@ -268,14 +198,14 @@ def _episodes(section, rate):
 
 def contract_from_dict(raw, source='<dict>'):
     """Validate a contract mapping (as parsed from YAML) and return a Contract."""
-    top = _Section(raw, '', source)
+    top = Section(raw, '', source)
     if top.get('format', (str,), CONTRACT_FORMAT) != CONTRACT_FORMAT:
         top.fail(f'unsupported format {raw["format"]!r}; this csil_ros reads {CONTRACT_FORMAT}',
                  'format')
     name = top.get('name', (str,), 'unnamed')
     rate = float(top.get('control_rate_hz', (int, float), check=lambda v: v > 0))
     top.used.update({'alignment', 'observation', 'action', 'episodes'})
-    align = _Section(raw.get('alignment', {}), 'alignment', source)
+    align = Section(raw.get('alignment', {}), 'alignment', source)
     alignment = Alignment(
         rule=align.choice('rule', RULES, 'hold'),
         tolerance_s=float(align.get('tolerance_s', (int, float), 0.5 / rate,
@@ -285,7 +215,7 @@ def contract_from_dict(raw, source='<dict>'):
     observation = _observation(raw.get('observation'), source, alignment)
     if 'action' not in raw:
         top.fail('is required', 'action')
-    act = _Section(raw['action'], 'action', source)
+    act = Section(raw['action'], 'action', source)
     action = _message_feature(act, 'action', alignment, observed=False)
     low, high = act.numbers('low'), act.numbers('high')
     try:
@@ -295,7 +225,7 @@ def contract_from_dict(raw, source='<dict>'):
     act.finish()
     if 'episodes' not in raw:
         top.fail('is required (mode: event, flag, trigger, gap or bag)', 'episodes')
-    episodes = _episodes(_Section(raw['episodes'], 'episodes', source), rate)
+    episodes = _episodes(Section(raw['episodes'], 'episodes', source), rate)
     top.finish()
     contract = Contract(name, rate, alignment, observation, action, bounds, episodes, source,
                         raw)
@@ -306,8 +236,10 @@ def contract_from_dict(raw, source='<dict>'):
             raise ContractError(f'contract {source}: topic {feature.topic} is declared as '
                                 f'{seen[feature.topic].msgtype} and as {feature.msgtype}')
         first = seen[feature.topic]
-        if (first.stamps, first.rule, first.tolerance_s) != (
-                feature.stamps, feature.rule, feature.tolerance_s):
+        # The action is never aligned, so only its time base has to agree with an observation.
+        compared = 1 if feature is action else 3
+        if (first.stamps, first.rule, first.tolerance_s)[:compared] != (
+                feature.stamps, feature.rule, feature.tolerance_s)[:compared]:
             raise ContractError(f'contract {source}: features {first.name} and {feature.name} '
                                 f'read topic {feature.topic} with different stamps, rule or '
                                 f'tolerance_s; one topic is aligned one way')

@@ -251,8 +251,12 @@ class CompiledContract:
             if function is None:
                 parts[name] = inputs[0] - inputs[1]
                 continue
-            rows = [np.asarray(function(*(x[i] for x in inputs)), dtype=np.float64).ravel()
-                    for i in range(len(inputs[0]))]
+            try:
+                rows = [np.asarray(function(*(x[i] for x in inputs)), dtype=np.float64).ravel()
+                        for i in range(len(inputs[0]))]
+            except Exception as err:  # the contract's own code; report it, not a traceback
+                raise ContractError(f'derived feature {name}: {feature.function} failed: '
+                                    f'{type(err).__name__}: {err}') from None
             if rows and rows[0].size != feature.size:
                 raise ContractError(f'derived feature {name}: {feature.function} returned '
                                     f'{rows[0].size} values, the contract says size '

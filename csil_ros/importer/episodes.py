@@ -34,9 +34,9 @@ def _first_bad(values, labels, times, stream_rows, streams_bad):
 
 
 class _Builder:
-    def __init__(self, contract, compiled, streams, lost):
+    def __init__(self, contract, compiled, streams, action, lost):
         self.contract, self.compiled, self.streams, self.lost = contract, compiled, streams, lost
-        self.action = streams[contract.action.topic]
+        self.action = action
         self.dt = 1e9 / contract.control_rate_hz
         self.rules = {}  # topic -> (rule, tolerance ns): every feature of a topic agrees
         for feature in contract.observation:
@@ -118,9 +118,13 @@ class _Builder:
                                    self.streams[topic].bad if topic else {}))
 
 
-def build_episodes(contract, compiled, streams, windows, lost, bag_path, report):
-    """Return the episodes of one bag that pass every check; record the others in `report`."""
-    builder = _Builder(contract, compiled, streams, lost)
+def build_episodes(contract, compiled, streams, action, windows, lost, bag_path, report):
+    """
+    Return the episodes of one bag that pass every check; record the others in `report`.
+
+    `streams` maps each observation topic to its Stream, `action` is the action topic's.
+    """
+    builder = _Builder(contract, compiled, streams, action, lost)
     episodes = []
     inside = np.zeros(len(builder.action.times), dtype=bool)
     for window in windows:

@@ -137,10 +137,15 @@ class _Decoder:
             except Exception as err:  # rosbags raises SerdeError, struct and index errors
                 self._undecodable(info, stamp, err)
 
-    def stream(self, info, times, raws, vectorizer, header):
-        """Decode and vectorise one topic: the hot loop of an import."""
-        bad, decode = {}, self._function(info)
-        values = np.empty((len(raws), vectorizer.size), dtype=np.float64)
+    def streams(self, info, times, raws, vectorizers, header):
+        """
+        Decode one topic once and vectorise it for each reader: the hot loop of an import.
+
+        Two readers read one topic when the action topic is also observed.
+        """
+        decode = self._function(info)
+        tables = [(vectorizer, np.empty((len(raws), vectorizer.size)), {})
+                  for vectorizer in vectorizers]
         stamps = [] if header else times
         for row, (stamp, data) in enumerate(zip(times, raws)):
             try:
@@ -149,20 +154,22 @@ class _Decoder:
                 self._undecodable(info, stamp, err)
                 if header:
                     stamps.append(stamp)
-                values[row], bad[row] = np.nan, 'it does not decode'
+                for _, values, bad in tables:
+                    values[row], bad[row] = np.nan, 'it does not decode'
                 continue
             if header:
                 sec, nanosec = _STAMP(msg)
                 stamps.append(sec * 1_000_000_000 + nanosec)
-            try:
-                vectorizer(msg, values[row])
-            except VectorizeError as err:
-                values[row], bad[row] = np.nan, str(err)
+            for vectorizer, values, bad in tables:
+                try:
+                    vectorizer(msg, values[row])
+                except VectorizeError as err:
+                    values[row], bad[row] = np.nan, str(err)
         stamps = np.asarray(stamps, dtype=np.int64)
         if header and len(stamps) and not stamps.any():
             raise BagError(f'{self.bag.path}: every header stamp on {info.name} is zero (its '
                            f'publisher does not set them); use stamps: receive for it')
-        return align.Stream(stamps, values, bad)
+        return [align.Stream(stamps, values, bad) for _, values, bad in tables]
 
 
 def _check_header(store, feature):
@@ -210,15 +217,24 @@ def import_bag(path, contract, report, salvage=False, progress=None):
         notes = list(bag.notes)
         decoded = _check_counts(bag, wanted, raw, lost, notes, damage)
         decoder = _Decoder(bag, store, salvage)
-        features = {f.topic: f for f in contract.observation if isinstance(f, MessageFeature)}
-        features[contract.action.topic] = contract.action
-        streams = {}
-        for topic, feature in features.items():
-            vectorizer = (compiled.action if topic == contract.action.topic
-                          else compiled.observation_topics[topic])
-            streams[topic] = decoder.stream(wanted[topic], *raw[wanted[topic].name], vectorizer,
-                                            _check_header(store, feature))
-        action = streams[contract.action.topic]
+        readers = {}  # topic -> (feature deciding its time base, [(role, vectorizer)])
+        for feature in contract.observation:
+            if isinstance(feature, MessageFeature) and feature.topic not in readers:
+                readers[feature.topic] = (feature, [(feature.topic,
+                                                     compiled.observation_topics[feature.topic])])
+        # An observed action topic shares the observation's time base (the contract checks).
+        readers.setdefault(contract.action.topic, (contract.action, []))[1].append(
+            (None, compiled.action))
+        streams, action = {}, None
+        for topic, (feature, roles) in readers.items():
+            info = wanted[topic]
+            made = decoder.streams(info, *raw[info.name], [v for _, v in roles],
+                                   _check_header(store, feature))
+            for (role, _), stream in zip(roles, made):
+                if role is None:
+                    action = stream
+                else:
+                    streams[role] = stream
         windows = _windows(contract, decoder, wanted, raw, action, notes)
         lost += decoder.lost
         notes += [f'{count} messages on {topic} end in more CDR padding than rosbags accepts '
@@ -229,8 +245,8 @@ def import_bag(path, contract, report, salvage=False, progress=None):
     report.notes += [n if n.startswith(str(bag.path)) else f'{bag.path}: {n}' for n in notes]
     report.damage += damage
     _note_rate(contract, action, bag.path, report)
-    return (build_episodes(contract, compiled, streams, windows, lost, bag.path, report),
-            compiled)
+    return (build_episodes(contract, compiled, streams, action, windows, lost, bag.path,
+                           report), compiled)
 
 
 def _note_rate(contract, action, path, report):

@@ -81,6 +81,7 @@ class Bag:
         self.topics, self.files, self.notes = {}, [], []
         self.kind, self.message_compression = '', False
         self._stack = ExitStack()
+        self._tmp = None  # folder for decompressed copies of file-compressed storage
         try:
             self._open()
         except BaseException:
@@ -173,7 +174,7 @@ class Bag:
 
     def _decompressed(self, path):
         """Return a temporary decompressed copy of a file-compressed storage file."""
-        if not hasattr(self, '_tmp'):
+        if self._tmp is None:
             self._tmp = Path(self._stack.enter_context(
                 tempfile.TemporaryDirectory(prefix='csil_ros_bag_')))
         target = self._tmp / path.stem  # 'x.mcap.zstd' -> 'x.mcap'
