@@ -51,8 +51,8 @@ def import_demonstrations(bags, contract, salvage=False, progress=True):
     """Return (DemonstrationSet, Report, compiled contract) for `bags`; raise on failure."""
     report, episodes, compiled = Report(), [], None
     # disable=None: a bar on a terminal, no carriage-return clutter in logs and pipes.
-    with tqdm(total=0, unit='msg', unit_scale=True, disable=None if progress else True,
-              leave=False, file=sys.stderr) as bar:
+    with tqdm(total=None, unit='msg', unit_scale=True, disable=None if progress else True,
+              leave=False, file=sys.stderr, delay=0.5) as bar:
         for bag in bags:
             found, compiled = import_bag(bag, contract, report, salvage=salvage,
                                          progress=bar if progress else None)

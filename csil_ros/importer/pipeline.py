@@ -17,6 +17,7 @@ from csil_ros.importer.typestores import build_typestore, CdrDecoder
 import numpy as np
 
 _STAMP = attrgetter('header.stamp.sec', 'header.stamp.nanosec')
+_PROGRESS_MASK = 4095  # the decode loop reports progress every 4096 messages
 
 
 def _resolve(bag, contract):
@@ -110,8 +111,8 @@ def _check_counts(bag, wanted, raw, lost, notes, damage):
 class _Decoder:
     """Deserialise a topic's raw messages and vectorise them (the shared contract readers)."""
 
-    def __init__(self, bag, store, salvage):
-        self.bag, self.salvage, self.store = bag, salvage, store
+    def __init__(self, bag, store, salvage, progress=None):
+        self.bag, self.salvage, self.store, self.progress = bag, salvage, store, progress
         self.lost = []  # (time, time) of messages that would not decode (salvage)
         self.cdr = {}  # topic -> CdrDecoder, for the padding note
 
@@ -147,7 +148,10 @@ class _Decoder:
         tables = [(vectorizer, np.empty((len(raws), vectorizer.size)), {})
                   for vectorizer in vectorizers]
         stamps = [] if header else times
+        progress = self.progress
         for row, (stamp, data) in enumerate(zip(times, raws)):
+            if progress and not row & _PROGRESS_MASK:
+                progress(min(_PROGRESS_MASK + 1, len(raws) - row))
             try:
                 msg = decode(data)
             except Exception as err:  # rosbags raises SerdeError, struct and index errors
@@ -210,13 +214,16 @@ def import_bag(path, contract, report, salvage=False, progress=None):
             compiled = CompiledContract(contract, store.fielddefs)
         except ContractError as err:
             raise ContractError(f'{err} (message definitions from {bag.path})') from None
-        if progress:
+        if progress is not None:
             progress.reset(total=sum(info.declared for info in wanted.values()))
-            progress.set_description(bag.path.name)
-        raw, lost, damage = _read(bag, wanted, progress.update if progress else None)
+            progress.set_description(f'{bag.path.name}: reading')
+        raw, lost, damage = _read(bag, wanted, None if progress is None else progress.update)
         notes = list(bag.notes)
         decoded = _check_counts(bag, wanted, raw, lost, notes, damage)
-        decoder = _Decoder(bag, store, salvage)
+        if progress is not None:
+            progress.reset(total=sum(decoded.values()))
+            progress.set_description(f'{bag.path.name}: decoding')
+        decoder = _Decoder(bag, store, salvage, None if progress is None else progress.update)
         readers = {}  # topic -> (feature deciding its time base, [(role, vectorizer)])
         for feature in contract.observation:
             if isinstance(feature, MessageFeature) and feature.topic not in readers:
