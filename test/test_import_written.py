@@ -5,16 +5,21 @@ The expected data are recomputed independently: a LiveObservation (the policy no
 fed the same rclpy messages in time order, and read at each command, as a node would.
 """
 
+import io
 import json
 
 from csil_ros.contract import compile_contract, contract_from_dict, LiveObservation
+from csil_ros.contract import load_contract
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.importer.cli import main
+from csil_ros.importer.pipeline import import_bag
+from csil_ros.importer.report import Report
 from import_fixtures import BagWriter, command, joint_state, push_bag, PUSH_CONTRACT, SECOND
 import numpy as np
 import pytest
 from sensor_msgs.msg import MagneticField, Temperature
 from std_msgs.msg import Bool, Empty
+from tqdm import tqdm
 import yaml
 
 
@@ -227,3 +232,16 @@ def test_split_bag_and_the_same_files_without_metadata(tmp_path, capsys, storage
     first, second = (DemonstrationSet.load(tmp_path / f'{x}.safetensors') for x in 'ab')
     np.testing.assert_array_equal(first.observation, second.observation)
     np.testing.assert_array_equal(first.action, second.action)
+
+
+def test_progress_bar_follows_reading_then_decoding(tmp_path):
+    push_bag(tmp_path / 'bag', episodes=2, steps=10)
+    shown = io.StringIO()
+    with tqdm(total=None, file=shown, mininterval=0, disable=False) as bar:
+        episodes, _ = import_bag(tmp_path / 'bag', load_contract(PUSH_CONTRACT), Report(),
+                                 progress=bar)
+        declared = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())[
+            'rosbag2_bagfile_information']['message_count']
+        assert bar.n == bar.total == declared
+    assert len(episodes) == 2
+    assert 'bag: reading: 100%' in shown.getvalue() and 'bag: decoding: 100%' in shown.getvalue()

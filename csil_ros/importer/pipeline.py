@@ -132,6 +132,8 @@ class _Decoder:
     def messages(self, info, times, raws):
         """Yield (time, message) for the episode topic; undecodable ones are lost or fatal."""
         decode = self._function(info)
+        if self.progress:
+            self.progress(len(raws))
         for stamp, data in zip(times, raws):
             try:
                 yield stamp, decode(data)
