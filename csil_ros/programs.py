@@ -17,7 +17,13 @@ PROGRAMS = {
     'train_expert': (
         'train-expert', 'sim_bridge.expert_training:main',
         'train a SAC expert for a locomotion task (resumable), weights + returns to JSON'),
+    'sim_bridge': (
+        'sim-bridge', 'sim_bridge.node:main',
+        'MuJoCo robot stand-in: a task behind ROS 2 topics, realtime or lockstep'),
+    'record_demos': (
+        'record-demos', 'sim_bridge.recorder:main',
+        'roll out a task expert into a demonstration rosbag (mcap or sqlite3)'),
     'bench': (
         'bench', 'csil_ros.bench.cli:main',
-        'benchmarks (learner, ...), JSON as the last line with --json'),
+        'benchmarks (learner, expert, ...), JSON as the last line with --json'),
 }

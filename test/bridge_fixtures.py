@@ -1,0 +1,155 @@
+"""
+The bridge node as a separate process, and a plain rclpy client (no project code) to drive it.
+
+Both run on this test run's own ROS domain (100 + pid % 100) with discovery limited to the
+host, so parallel runs and other robots on the network never meet them.
+"""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, PoseStamped
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_srvs.srv import Trigger
+
+REPO = Path(__file__).resolve().parents[1]
+DOMAIN_ID = 100 + os.getpid() % 100
+ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+
+
+def stamp_ns(msg):
+    """Return a message's header stamp in nanoseconds."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+class BridgeProcess:
+    """`python -m sim_bridge.node` with the given -p parameters, output to a temporary file."""
+
+    config = REPO / 'config' / 'sim_bridge.yaml'  # the defaults, as a user would pass them
+
+    def __init__(self, *parameters):
+        """Start the node process on the test domain."""
+        self.log = tempfile.TemporaryFile(mode='w+')
+        command = [sys.executable, '-m', 'sim_bridge.node', '--ros-args', '--params-file',
+                   str(self.config)]
+        for parameter in parameters:
+            command += ['-p', parameter]
+        self.process = subprocess.Popen(
+            command, cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=self.log,
+            stderr=subprocess.STDOUT)
+
+    def output(self):
+        """Return what the process printed so far."""
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self, sig=signal.SIGINT, timeout=15.0):
+        """Send ``sig``, wait for the exit (kill after ``timeout``); return (code, output)."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+        try:
+            code = self.process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=10)
+            code = None  # it had to be killed
+        return code, self.output()
+
+
+class Client:
+    """A plain rclpy node in its own context: records what the bridge publishes."""
+
+    def __init__(self):
+        """Create the node, its subscriptions, command publisher and reset client."""
+        self._saved = {key: os.environ.get(key) for key in ROS_ENV}
+        os.environ.update(ROS_ENV)  # read by the middleware when the context starts
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
+        self.node = rclpy.create_node('bridge_test_client', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        qos = QoSProfile(depth=200)  # reliable, volatile: every message, nothing stale
+        self.joints, self.events, self.pucks, self.goals, self.diagnostics = [], [], [], [], []
+        node = self.node
+        node.create_subscription(JointState, 'joint_states', self.joints.append, qos)
+        node.create_subscription(PoseStamped, 'puck_pose', self.pucks.append, qos)
+        node.create_subscription(PointStamped, 'goal_point', self.goals.append, qos)
+        node.create_subscription(String, 'episode_event',
+                                 lambda msg: self.events.append(json.loads(msg.data)), qos)
+        node.create_subscription(
+            DiagnosticArray, '/diagnostics', lambda msg: self.diagnostics.append(
+                (time.monotonic(), {kv.key: kv.value for kv in msg.status[0].values},
+                 msg.status[0].level)), qos)
+        self.command = node.create_publisher(Float64MultiArray, 'command', qos)
+        self.reset_client = node.create_client(Trigger, 'reset')
+
+    def spin_until(self, predicate, timeout=10.0):
+        """Process callbacks until ``predicate()`` holds; return False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def spin_for(self, seconds):
+        """Process callbacks for ``seconds``."""
+        self.spin_until(lambda: False, timeout=seconds)
+
+    def connect(self, timeout=30.0):
+        """Wait until the bridge and this client see each other and an observation arrived."""
+        assert self.spin_until(
+            lambda: self.command.get_subscription_count() > 0 and self.joints
+            and self.reset_client.service_is_ready(), timeout), 'the bridge never showed up'
+
+    def send(self, values, label=None):
+        """Publish a command, with a one-dimension layout when ``label`` is given."""
+        msg = Float64MultiArray(data=[float(v) for v in values])
+        if label is not None:
+            msg.layout.dim = [MultiArrayDimension(label=label, size=len(values),
+                                                  stride=len(values))]
+        self.command.publish(msg)
+
+    def step(self, values, label=None, timeout=10.0):
+        """Send one command and return the joint state that answers it."""
+        count = len(self.joints)
+        self.send(values, label)
+        assert self.spin_until(lambda: len(self.joints) > count, timeout), 'no answer'
+        return self.joints[-1]
+
+    def reset(self):
+        """Call the reset service; return the response once the new episode's start arrived."""
+        starts = sum(e['event'] == 'start' for e in self.events)
+        future = self.reset_client.call_async(Trigger.Request())
+        assert self.spin_until(future.done), 'reset did not answer'
+        assert self.spin_until(lambda: sum(e['event'] == 'start' for e in self.events) > starts)
+        return future.result()
+
+    def fresh_diagnostics(self, timeout=5.0):
+        """Return the values of the first /diagnostics status that arrives from now on."""
+        since = time.monotonic()
+        assert self.spin_until(lambda: self.diagnostics and self.diagnostics[-1][0] > since,
+                               timeout), 'no /diagnostics'
+        return self.diagnostics[-1][1]
+
+    def close(self):
+        """Destroy the node and shut its context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        for key, value in self._saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value

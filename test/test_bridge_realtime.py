@@ -1,0 +1,93 @@
+"""
+The bridge node in realtime mode (50 Hz here), in its own process, seen by a plain rclpy client.
+
+It must tick at the rate whether or not commands arrive, hold the last command, count the ticks
+without a new one, end episodes at the time limit by itself, and stop cleanly on SIGTERM.
+"""
+
+import signal
+import time
+
+from bridge_fixtures import BridgeProcess, Client, stamp_ns
+from diagnostic_msgs.msg import DiagnosticStatus
+import numpy as np
+import pytest
+from sim_bridge.tasks import push
+
+RATE_HZ = 50.0
+
+
+@pytest.fixture(scope='module')
+def bridge():
+    """Start a realtime bridge and a client; stop it with SIGTERM and check it exits cleanly."""
+    process = BridgeProcess('mode:=realtime', f'control_rate_hz:={RATE_HZ}',
+                            'diagnostics_period_s:=0.25')
+    client = Client()
+    try:
+        client.connect()
+        yield client
+    finally:
+        client.close()
+        code, output = process.stop(signal.SIGTERM)
+        assert code == 0, f'the bridge exited with {code} after SIGTERM:\n{output}'
+        assert 'Traceback' not in output, output
+        assert process.process.poll() is not None
+
+
+def test_ticks_at_the_control_rate_without_commands(bridge):
+    count = len(bridge.joints)
+    started = time.monotonic()
+    bridge.spin_for(2.0)
+    received = bridge.joints[count:]
+    elapsed = time.monotonic() - started
+    stamps = np.array([stamp_ns(msg) for msg in received]) / 1e9
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    assert rate == pytest.approx(RATE_HZ, rel=0.1)
+    assert len(received) / elapsed == pytest.approx(RATE_HZ, rel=0.1)
+
+
+def _missed_while(bridge, action, seconds):
+    """Run ``action`` every ~5 ms; return (missed-command count, ticks) between diagnostics."""
+    first = len(bridge.diagnostics)
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        action()
+        bridge.spin_for(0.005)
+    inside = bridge.diagnostics[first:]
+    assert len(inside) >= 3, 'too few /diagnostics statuses'
+    (start, values, _), (end, last, _) = inside[0], inside[-1]
+    missed = int(last['late_or_missing_commands']) - int(values['late_or_missing_commands'])
+    return missed, (end - start) * RATE_HZ
+
+
+def test_holds_the_last_command_and_counts_missing_ones(bridge):
+    bridge.reset()
+    command = [0.4, -0.4, 0.3]
+    # A controller streaming commands faster than the rate: hardly any tick lacks a new one
+    # (only when this loaded host stalls a process for a period).
+    missed, ticks = _missed_while(bridge, lambda: bridge.send(command), 1.0)
+    assert missed <= ticks / 4, (missed, ticks)
+    silent = len(bridge.joints)
+    # The controller stops: every tick now lacks a new command.
+    missed, ticks = _missed_while(bridge, lambda: None, 1.0)
+    assert missed >= 0.8 * ticks, (missed, ticks)
+    assert bridge.diagnostics[-1][2] == DiagnosticStatus.WARN  # the status says so
+    # Zero-order hold: the arm keeps moving at the last command (velocity actuators track it).
+    velocities = np.array([msg.velocity for msg in bridge.joints[silent + 5:silent + 15]])
+    np.testing.assert_allclose(velocities, np.tile(command, (len(velocities), 1)), atol=0.1)
+
+
+def test_time_limit_ends_the_episode_and_the_next_starts_one_tick_later(bridge):
+    bridge.reset()
+    episode = bridge.events[-1]['episode']
+    assert bridge.spin_until(lambda: bridge.events[-1]['event'] == 'end', timeout=10.0)
+    end = bridge.events[-1]
+    assert end['episode'] == episode and end['steps'] == push.MAX_EPISODE_STEPS
+    assert end['truncated'] and not end['terminated'] and isinstance(end['success'], bool)
+    last = bridge.joints[-1]
+    assert bridge.spin_until(lambda: bridge.events[-1]['event'] == 'start')
+    assert bridge.events[-1]['episode'] == episode + 1
+    assert bridge.spin_until(lambda: stamp_ns(bridge.joints[-1]) > stamp_ns(last))
+    gap_s = (stamp_ns(bridge.joints[-1]) - stamp_ns(last)) / 1e9
+    # One tick later; rcl timers keep their schedule, so a late tick is followed by an early one.
+    assert 0 < gap_s < 2.5 / RATE_HZ
