@@ -65,5 +65,9 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': console_scripts,
+        # Derived observation features contracts may name (csil_ros/contract/derived.py).
+        'csil_ros.derived_features': [
+            'push.fingertip_xy = sim_bridge.tasks.push:forward_kinematics',
+        ],
     },
 )

@@ -22,9 +22,10 @@ observation:
     type: sensor_msgs/msg/JointState
     joints: [shoulder_joint, elbow_joint, wrist_joint]
     field: velocity
-  # [6:8] fingertip xy (m): no topic carries it; the task's forward kinematics computes it.
+  # [6:8] fingertip xy (m): no topic carries it; the task's forward kinematics computes it
+  # (registered by setup.py as the derived feature push.fingertip_xy).
   - name: fingertip
-    function: sim_bridge.tasks.push:forward_kinematics
+    function: push.fingertip_xy
     inputs: [joint_position]
     size: 2
   # [8:10] puck centre xy (m).

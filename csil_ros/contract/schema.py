@@ -40,7 +40,7 @@ class DerivedFeature:
 
     name: str  # unique label in the layout
     inputs: tuple  # names of the features it is computed from
-    function: str  # 'module:callable' taking the inputs' vectors; '' means inputs[0] - inputs[1]
+    function: str  # registered derived feature (derived.py); '' means inputs[0] - inputs[1]
     size: int  # number of values the function returns; 0 for a difference (the inputs' size)
 
 
@@ -148,7 +148,7 @@ def _observation(items, source, alignment):
         kinds = [k for k in ('topic', 'difference', 'function') if k in section.value]
         if len(kinds) != 1:
             section.fail('needs exactly one of `topic` (read a message), `difference: [a, b]` '
-                         'or `function: module:callable` (computed from other features)')
+                         'or `function: <registered name>` (computed from other features)')
         if kinds[0] == 'topic':
             feature = _message_feature(section, name, alignment)
         elif kinds[0] == 'difference':
@@ -157,8 +157,9 @@ def _observation(items, source, alignment):
                 section.fail('must name exactly two features [a, b] (gives a - b)', 'difference')
             feature = DerivedFeature(name, inputs, '', 0)
         else:
-            function = section.get('function', (str,), check=lambda v: ':' in v,
-                                   hint=' (expected module:callable)')
+            function = section.get('function', (str,), check=lambda v: v and ':' not in v,
+                                   hint=' (expected a registered derived-feature name such as '
+                                        'push.fingertip_xy, not module:callable)')
             feature = DerivedFeature(name, section.strings('inputs'), function,
                                      section.get('size', (int,), check=lambda v: v > 0))
         if isinstance(feature, DerivedFeature):

@@ -8,9 +8,9 @@ rosbags-deserialized one (numpy fields) give the same numbers. Arrays go through
 which wraps array.array and numpy buffers without a Python loop over elements.
 """
 
-import importlib
 from operator import attrgetter
 
+from csil_ros.contract.derived import load_derived_feature
 from csil_ros.contract.fieldpaths import compile_path, joint_leaves, SelectorError
 from csil_ros.contract.schema import ContractError, MessageFeature
 import numpy as np
@@ -178,10 +178,9 @@ class TopicVectorizer:
 
 
 def _load_function(feature):
-    module_name, _, attribute = feature.function.partition(':')
     try:
-        function = getattr(importlib.import_module(module_name), attribute)
-    except (ImportError, AttributeError) as err:
+        function = load_derived_feature(feature.function)
+    except (LookupError, ImportError, AttributeError) as err:
         raise ContractError(f'derived feature {feature.name}: cannot load {feature.function}: '
                             f'{err}') from None
     if not callable(function):
