@@ -14,6 +14,8 @@ BENCHMARKS = {
                 'CSIL and SAC update steps per second and the fraction of the matmul roofline'),
     'import': ('csil_ros.bench.import_bench',
                'rosbag import messages/s against a plain rosbags read-and-deserialize loop'),
+    'expert': ('csil_ros.bench.expert',
+               'task expert vs random policy (success, return); bridge lockstep steps/s vs raw'),
 }
 
 

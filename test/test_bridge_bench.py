@@ -1,0 +1,41 @@
+"""`csil-ros bench expert`: its report, the bridge driven over DDS, and tasks without an expert."""
+
+import json
+
+from bridge_fixtures import DOMAIN_ID
+from csil_ros.bench.cli import main
+import pytest
+from sim_bridge.tasks import make_expert, make_task, TASK_NAMES
+
+
+def test_push_report_has_expert_random_and_bridge_rates(capsys):
+    assert main(['expert', '--episodes', '3', '--raw-steps', '300', '--bridge-steps', '100',
+                 '--domain-id', str(DOMAIN_ID), '--json']) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report['task'] == 'push' and report['episodes'] == 3
+    assert report['expert'] == 'PushExpert'
+    assert report['expert_success'] == 1.0  # the scripted expert is near perfect
+    assert report['expert_return'] > report['random_return']
+    assert report['raw_steps_per_s'] > 1000
+    assert 10 < report['bridge_lockstep_steps_per_s'] < report['raw_steps_per_s']
+
+
+def _task_without_expert():
+    for task in TASK_NAMES:
+        try:
+            make_expert(task, make_task(task))
+        except ValueError:
+            return task
+    pytest.skip('every task has an expert now')
+
+
+def test_task_without_expert_evaluates_random_only(capsys):
+    task = _task_without_expert()
+    assert main(['expert', '--task', task, '--episodes', '2', '--raw-steps', '100',
+                 '--bridge-steps', '0', '--json']) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    report = json.loads(out[-1])
+    assert report['expert'] is None and report['expert_return'] is None
+    assert 'no expert for task' in out[0] and 'expert_success' not in report
+    assert isinstance(report['random_return'], float)
+    assert report['bridge_lockstep_steps_per_s'] is None
