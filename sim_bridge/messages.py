@@ -47,7 +47,9 @@ SECOND = 1_000_000_000
 # event, next start event and first observation within a millisecond) while a slow reader
 # catches up; VOLATILE because a late joiner must not act on stale states (lockstep republishes
 # the first observation instead). It is also what ros2_control's command subscribers use, so the
-# same senders match.
+# same senders match. Measured (realtime at 200 Hz for 4 s, a reader stalling 20 ms every 100
+# messages): RELIABLE depth 10 got 762 of 762 joint states, BEST_EFFORT depth 10 761, and depth 1
+# lost a fifth (617 reliable, 612 best effort).
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                  reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
