@@ -159,6 +159,15 @@ def test_existing_bag_is_not_replaced_without_force(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ['bag']
 
 
+def test_force_replaces_an_existing_bag(tmp_path):
+    target = tmp_path / 'bag'
+    assert _record(target, '--episodes', '1') == 0
+    assert _record(target, '--episodes', '2', '--force') == 0
+    rows, _ = _read(target)
+    _check_timeline(rows, 2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['bag']
+
+
 def test_crash_while_writing_leaves_nothing(tmp_path, monkeypatch):
     calls = []
 
