@@ -147,7 +147,9 @@ def test_time_limit_ends_the_episode_and_the_next_command_starts_the_next(bridge
                    'return': pytest.approx(total, abs=1e-9), 'terminated': False,
                    'truncated': True, 'steps': push.MAX_EPISODE_STEPS}
     first = bridge.step([2.0, 2.0, 2.0])  # answers the last observation: not applied
-    assert bridge.events[-1] == {'event': 'start', 'episode': episode + 1}
+    # The start event travels on its own topic: DDS orders nothing across topics.
+    assert bridge.spin_until(
+        lambda: bridge.events[-1] == {'event': 'start', 'episode': episode + 1})
     assert stamp_ns(first) - stamp_ns(last) == PERIOD_NS  # the reset takes one period
     assert_state(first, env_at(episode + 1))
 
