@@ -5,6 +5,7 @@ Both run on this test run's own ROS domain (100 + pid % 100) with discovery limi
 host, so parallel runs and other robots on the network never meet them.
 """
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -153,3 +154,25 @@ class Client:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+@contextlib.contextmanager
+def running_bridge(stop_signal, *parameters):
+    """
+    Yield a connected Client to a bridge process started with ``parameters``.
+
+    Afterwards the bridge is stopped with ``stop_signal`` and must exit 0, without a traceback,
+    leaving no process behind.
+    """
+    process = BridgeProcess(*parameters)
+    client = Client()
+    try:
+        client.connect()
+        yield client
+    finally:
+        client.close()
+        code, output = process.stop(stop_signal)
+        name = signal.Signals(stop_signal).name
+        assert code == 0, f'the bridge exited with {code} after {name}:\n{output}'
+        assert 'Traceback' not in output, output
+        assert process.process.poll() is not None

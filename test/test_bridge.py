@@ -8,7 +8,7 @@ the env reset with seed s and then n more times, stepped with the commands the c
 import math
 import signal
 
-from bridge_fixtures import BridgeProcess, Client, stamp_ns
+from bridge_fixtures import BridgeProcess, running_bridge, stamp_ns
 import numpy as np
 import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -25,17 +25,9 @@ PERIOD_NS = 50_000_000
 @pytest.fixture(scope='module')
 def bridge():
     """Start a lockstep bridge and a client; stop it with SIGINT and check it exits cleanly."""
-    process = BridgeProcess('mode:=lockstep', f'seed:={SEED}', 'republish_period_s:=0.2')
-    client = Client()
-    try:
-        client.connect()
+    with running_bridge(signal.SIGINT, 'mode:=lockstep', f'seed:={SEED}',
+                        'republish_period_s:=0.2') as client:
         yield client
-    finally:
-        client.close()
-        code, output = process.stop(signal.SIGINT)
-        assert code == 0, f'the bridge exited with {code} after SIGINT:\n{output}'
-        assert 'Traceback' not in output, output
-        assert process.process.poll() is not None
 
 
 def env_at(episode):

@@ -8,7 +8,7 @@ without a new one, end episodes at the time limit by itself, and stop cleanly on
 import signal
 import time
 
-from bridge_fixtures import BridgeProcess, Client, stamp_ns
+from bridge_fixtures import running_bridge, stamp_ns
 from diagnostic_msgs.msg import DiagnosticStatus
 import numpy as np
 import pytest
@@ -20,18 +20,9 @@ RATE_HZ = 50.0
 @pytest.fixture(scope='module')
 def bridge():
     """Start a realtime bridge and a client; stop it with SIGTERM and check it exits cleanly."""
-    process = BridgeProcess('mode:=realtime', f'control_rate_hz:={RATE_HZ}',
-                            'diagnostics_period_s:=0.25')
-    client = Client()
-    try:
-        client.connect()
+    with running_bridge(signal.SIGTERM, 'mode:=realtime', f'control_rate_hz:={RATE_HZ}',
+                        'diagnostics_period_s:=0.25') as client:
         yield client
-    finally:
-        client.close()
-        code, output = process.stop(signal.SIGTERM)
-        assert code == 0, f'the bridge exited with {code} after SIGTERM:\n{output}'
-        assert 'Traceback' not in output, output
-        assert process.process.poll() is not None
 
 
 def test_ticks_at_the_control_rate_without_commands(bridge):
