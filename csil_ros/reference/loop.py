@@ -194,7 +194,8 @@ class ReferenceRun:
             results.plot_learning_curve(
                 self.run_dir / 'learning_curve.png', self.history, self.bc_level,
                 f'{self.config.task}: {self.config.method}, {self.demos.num_episodes} demos, '
-                f'seed {self.config.seed}', self.success_task)
+                f'seed {self.config.seed}', self.success_task,
+                self.config.learner.replay.min_online_transitions)
         (self.run_dir / 'policy.safetensors').write_bytes(
             self.learner.export_policy(self.learner.counters['updates']))
         return summary

@@ -51,8 +51,13 @@ def write_metrics(run_dir: Path, history: list, summary: dict) -> None:
 
 
 def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
-                        success_task: bool) -> None:
-    """Plot evaluation score against environment steps with the BC policy's level drawn in."""
+                        success_task: bool, updates_start: int = 0) -> None:
+    """
+    Plot evaluation score against environment steps with the BC policy's level drawn in.
+
+    updates_start (environment steps collected before the first update) is marked, so that the
+    warm-up, where the BC policy only collects, is not read as learning.
+    """
     key = 'eval_success_rate' if success_task else 'eval_return_mean'
     label = 'success rate' if success_task else 'return'
     steps = [row['env_steps'] for row in history]
@@ -65,6 +70,8 @@ def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
         ax.fill_between(steps, low, high, alpha=0.2)
     bc_value = bc_level['success_rate' if success_task else 'return_mean']
     ax.axhline(bc_value, color='tab:red', linestyle='--', label=f'BC policy ({bc_value:.2f})')
+    if updates_start:
+        ax.axvline(updates_start, color='grey', linestyle=':', label='updates start')
     ax.set_xlabel('environment steps')
     ax.set_ylabel(f'evaluation {label}')
     if success_task:
