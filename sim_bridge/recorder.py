@@ -152,6 +152,23 @@ def verify(path, written):
                               f'{found.get(topic, 0)} read back')
 
 
+def name_like_ros2_bag_record(bag: Path) -> None:
+    """
+    Give the written bag the layout `ros2 bag record` leaves: `<name>_0.<ext>`, distro jazzy.
+
+    rosbags names the single storage file `<name>.<ext>` and writes `ros_distro: rosbags`;
+    rosbag2 numbers its split files from `_0` and records the distro it ran on.
+    """
+    metadata = bag / 'metadata.yaml'
+    text = metadata.read_text()
+    for storage in bag.iterdir():
+        if storage.name != 'metadata.yaml':
+            numbered = f'{storage.stem}_0{storage.suffix}'
+            storage.rename(bag / numbered)
+            text = text.replace(f' {storage.name}\n', f' {numbered}\n')
+    metadata.write_text(text.replace('ros_distro: rosbags\n', 'ros_distro: jazzy\n'))
+
+
 def _size_kb(path):
     return sum(f.stat().st_size for f in Path(path).iterdir()) / 1024
 
@@ -179,6 +196,7 @@ def main(argv=None):
         start_ns = None if args.start_time is None else round(args.start_time * 1e9)
         counts, ends = record(bag, args.task, args.episodes, args.seed, args.storage,
                               args.compression, start_ns, progress=not args.quiet)
+        name_like_ros2_bag_record(bag)
         verify(bag, counts)
         if os.path.lexists(target):
             os.rename(target, scratch / 'replaced')

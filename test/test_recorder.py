@@ -113,6 +113,18 @@ def test_recorded_bag_reads_back_exactly(bags, storage):
     assert info['version'] == 9 and info['storage_identifier'] == storage
 
 
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_bag_layout_is_that_of_ros2_bag_record(bags, storage):
+    bag = bags[storage]
+    extension = {'mcap': 'mcap', 'sqlite3': 'db3'}[storage]
+    assert sorted(p.name for p in bag.iterdir()) == sorted(
+        ['metadata.yaml', f'{bag.name}_0.{extension}'])
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['relative_file_paths'] == [f'{bag.name}_0.{extension}']
+    assert info['files'][0]['path'] == f'{bag.name}_0.{extension}'
+    assert info['ros_distro'] == 'jazzy'
+
+
 def test_mcap_and_sqlite3_hold_the_same_messages(bags):
     mcap, _ = _read(bags['mcap'])
     sqlite, _ = _read(bags['sqlite3'])

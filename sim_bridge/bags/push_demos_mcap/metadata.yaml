@@ -8,13 +8,13 @@ rosbag2_bagfile_information:
   - duration:
       nanoseconds: 126200000000
     message_count: 10125
-    path: push_demos_mcap.mcap
+    path: push_demos_mcap_0.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
   message_count: 10125
   relative_file_paths:
-  - push_demos_mcap.mcap
-  ros_distro: rosbags
+  - push_demos_mcap_0.mcap
+  ros_distro: jazzy
   starting_time:
     nanoseconds_since_epoch: 1700000000000000000
   storage_identifier: mcap
