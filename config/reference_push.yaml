@@ -13,6 +13,9 @@ learner:
   bc:
     steps: 10000        # Adam steps of faithful BC (reference: 25000; 10 demos fit in fewer)
   critic_pretrain:
-    steps: 3000         # SARSA steps (reference: 5000)
+    # SARSA steps (reference: 5000). After 3000 the critic was far below its fixed point and
+    # the online phase first unlearned BC (0.50 -> 0.20 success); 20000 kept every evaluation
+    # at or above BC in two runs (README, "What the main job measures today").
+    steps: 20000
   replay:
     min_online_transitions: 2000  # BC-collected transitions before updates start (ref. 10000)
