@@ -14,8 +14,9 @@ learner:
     steps: 10000        # Adam steps of faithful BC (reference: 25000; 10 demos fit in fewer)
   critic_pretrain:
     # SARSA steps (reference: 5000). After 3000 the critic was far below its fixed point and
-    # the online phase first unlearned BC (0.50 -> 0.20 success); 20000 kept every evaluation
-    # at or above BC in two runs (README, "What the main job measures today").
+    # the online phase unlearned BC within 6k updates; 20000 held BC's level for 8k updates in
+    # two runs, but the full 20k-step run still collapsed later (README, "What the main job
+    # measures today"): this experiment does not yet show CSIL improving BC.
     steps: 20000
   replay:
     min_online_transitions: 2000  # BC-collected transitions before updates start (ref. 10000)
