@@ -8,6 +8,7 @@ parameters and returns detached metrics; nothing here logs.
 from dataclasses import dataclass
 
 from csil_ros.core import losses
+from csil_ros.core.config import method_uses_coherent_reward
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.replay import Batch
 import torch
@@ -98,7 +99,7 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
     reference's JAX update does), so one backward pass serves actor, critic, reward model and
     temperature.
     """
-    coherent = s.method in ('csil', 'csil_mlp', 'csil_no_refine')
+    coherent = method_uses_coherent_reward(s.method)
     n_demo = len(demo) if demo is not None else 0
     parts = [b for b in (demo, online) if b is not None]
     obs = torch.cat([b.observation for b in parts])
