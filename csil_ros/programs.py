@@ -23,6 +23,18 @@ PROGRAMS = {
     'record_demos': (
         'record-demos', 'sim_bridge.recorder:main',
         'roll out a task expert into a demonstration rosbag (mcap or sqlite3)'),
+    'policy': (
+        'policy', 'csil_ros.nodes.policy_node:main',
+        'policy inference node: observations -> commands, hot-swapped weights, transitions'),
+    'replay': (
+        'replay', 'csil_ros.nodes.replay_node:main',
+        'replay node: demonstrations, durable append-only store, streams to learners'),
+    'learner': (
+        'learner', 'csil_ros.nodes.learner_node:main',
+        'asynchronous CSIL learner node: BC, critic pretraining, online updates, weights'),
+    'experiment': (
+        'experiment', 'csil_ros.experiment.cli:main',
+        'one-command experiment: every node as its own process, evaluation, run folder'),
     'bench': (
         'bench', 'csil_ros.bench.cli:main',
         'benchmarks (learner, expert, ...), JSON as the last line with --json'),
