@@ -1,0 +1,1 @@
+"""The one-command experiment: every node as its own process, evaluation, a run folder."""
