@@ -16,6 +16,8 @@ BENCHMARKS = {
                'rosbag import messages/s against a plain rosbags read-and-deserialize loop'),
     'expert': ('csil_ros.bench.expert',
                'task expert vs random policy (success, return); bridge lockstep steps/s vs raw'),
+    'latency': ('csil_ros.bench.latency',
+                'policy node observation-to-command latency at 100 and 500 Hz under weight swaps'),
 }
 
 
