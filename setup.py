@@ -21,13 +21,16 @@ console_scripts.append('csil-ros = csil_ros.cli:main')
 
 def config_data_files():
     """
-    Return data_files entries installing config/ and its subfolders into share/csil_ros.
+    Return data_files installing config/ and the bundled bags into share/csil_ros.
 
     Every plain file is taken (relative paths), so new configs install without edits here;
-    config/contracts/push.yaml lands in share/csil_ros/config/contracts/.
+    config/contracts/push.yaml lands in share/csil_ros/config/contracts/ and
+    sim_bridge/bags/push_demos_mcap/ in share/csil_ros/sim_bridge/bags/ (csil_ros.nodes.paths
+    finds both in a source checkout and in an install).
     """
     entries = {}
-    for path in sorted(glob('config/**/*', recursive=True)):
+    for path in sorted(glob('config/**/*', recursive=True) +
+                       glob('sim_bridge/bags/**/*', recursive=True)):
         if os.path.isfile(path) and not os.path.basename(path).startswith('.'):
             entries.setdefault(os.path.dirname(path), []).append(path)
     return [(os.path.join('share', package_name, folder), files)

@@ -9,19 +9,42 @@ AMENT_PREFIX_PATH unset, so the ament index is asked only when it is set.
 import os
 from pathlib import Path
 
-SOURCE_CONFIG = Path(__file__).resolve().parents[2] / 'config'
+SOURCE_ROOT = Path(__file__).resolve().parents[2]
+SOURCE_CONFIG = SOURCE_ROOT / 'config'
+
+
+def package_roots() -> list:
+    """Return the source checkout's root (when there is one), then the installed share/ folder."""
+    roots = [SOURCE_ROOT] if SOURCE_CONFIG.is_dir() else []
+    if os.environ.get('AMENT_PREFIX_PATH'):
+        from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
+        try:
+            roots.append(Path(get_package_share_directory('csil_ros')))
+        except PackageNotFoundError:
+            pass
+    return roots
 
 
 def config_dirs() -> list:
     """Return the config folders to search: the source tree's, then installed share/ ones."""
-    dirs = [SOURCE_CONFIG] if SOURCE_CONFIG.is_dir() else []
-    if os.environ.get('AMENT_PREFIX_PATH'):
-        from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
-        try:
-            dirs.append(Path(get_package_share_directory('csil_ros')) / 'config')
-        except PackageNotFoundError:
-            pass
-    return dirs
+    return [root / 'config' for root in package_roots()]
+
+
+def data_path(path: str) -> Path:
+    """
+    Resolve a data path such as 'sim_bridge/bags/push_demos_mcap'.
+
+    As given (absolute, or relative to the working directory) when it exists; otherwise
+    relative to the package's source root or its installed share/ folder, so parameter files
+    can name bundled data wherever the program runs.
+    """
+    given = Path(path).expanduser()
+    if given.exists() or given.is_absolute():
+        return given
+    for root in package_roots():
+        if (root / given).exists():
+            return root / given
+    return given
 
 
 def config_file(name_or_path: str, folder: str = '') -> Path:
