@@ -16,6 +16,7 @@ from pathlib import Path
 import shutil
 import sys
 
+from csil_ros.experiment.config_files import check_parameters
 from csil_ros.experiment.runner import (default_run_dir, Experiment, ExperimentError,
                                         ExperimentSettings, load_parameter_file)
 from csil_ros.nodes.paths import config_file
@@ -77,6 +78,7 @@ def main(argv=None) -> int:
     try:
         path = config_file(args.config)
         sections = _apply_overrides(load_parameter_file(path), args)
+        check_parameters(sections)
         settings = settings_from(sections['experiment'])
         run_dir = Path(args.run_dir or settings.run_dir or default_run_dir(sections))
         _clear_run_dir(run_dir)

@@ -87,6 +87,27 @@ def render_section(table: dict, values: dict) -> list:
     return lines
 
 
+def flat_names(values: dict, prefix: str = '') -> list:
+    """Return the dotted parameter names of a nested ros__parameters dict."""
+    names = []
+    for key, value in values.items():
+        if isinstance(value, dict):
+            names += flat_names(value, f'{prefix}{key}.')
+        else:
+            names.append(f'{prefix}{key}')
+    return names
+
+
+def check_parameters(sections: dict) -> None:
+    """Raise ValueError naming any parameter that its node does not declare."""
+    tables = parameter_tables()
+    for section, values in sections.items():
+        unknown = sorted(set(flat_names(values)) - set(tables[section]))
+        if unknown:
+            raise ValueError(f'unknown parameters in {section}: {unknown} (the node declares '
+                             f'{sorted(tables[section])})')
+
+
 def render(name: str) -> str:
     """Return the text of config/experiment_<name>.yaml."""
     title, overrides = EXPERIMENTS[name]
