@@ -6,6 +6,7 @@ ros2 launch is not installable from the wheels. Each node is `python -m <module>
 (arguments are passed as a list, so no user string is ever interpreted by a shell).
 """
 
+import ctypes
 from dataclasses import dataclass, field
 import os
 from pathlib import Path
@@ -15,6 +16,15 @@ import sys
 import time
 
 LOG_TAIL_LINES = 15  # lines of a dead node's log repeated in the runner's error
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent():
+    """Ask Linux to SIGTERM the child when the runner dies, even by SIGKILL (no orphans)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the runner's own shutdown still stops them
+        pass
 
 
 @dataclass
@@ -37,7 +47,7 @@ class NodeProcess:
         command = [sys.executable, '-u', '-m', spec.module, '--ros-args', *spec.ros_args]
         self.process = subprocess.Popen(
             command, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, start_new_session=True)
+            stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
 
     def poll(self):
         """Return the exit code, or None while running."""

@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import signal
 import time
 
 from csil_ros.experiment.monitor import ExperimentMonitor
@@ -31,6 +32,10 @@ NODE_MODULES = {
     'learner': 'csil_ros.nodes.learner_node',
 }
 POLL_S = 0.1  # spin granularity of the runner's loop
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 class ExperimentError(RuntimeError):
@@ -157,6 +162,7 @@ class Experiment:
 
     def run(self) -> dict:
         """Run to the end of the budget's final evaluation; return the summary."""
+        signal.signal(signal.SIGTERM, _raise_interrupt)  # stop the nodes as SIGINT does
         os.environ.update(self.ros_env)  # the monitor's middleware reads these at init
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=self.domain_id)
@@ -173,7 +179,7 @@ class Experiment:
         except ExperimentError as err:
             error = err
         except KeyboardInterrupt:
-            error = ExperimentError('interrupted (SIGINT): stopping every node')
+            error = ExperimentError('interrupted (SIGINT or SIGTERM): every node was stopped')
         finally:
             bar.close()
             exits = self.group.stop(self.settings.shutdown_timeout_s)
