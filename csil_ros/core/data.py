@@ -10,8 +10,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from safetensors import safe_open
-from safetensors.numpy import load_file, save_file
+from safetensors import safe_open, SafetensorError
+from safetensors.numpy import load, load_file, save, save_file
 
 DATASET_FORMAT = 'csil_ros.demonstrations/1'
 _ARRAYS = ('observation', 'action', 'next_observation', 'next_action', 'next_action_valid',
@@ -85,8 +85,8 @@ class DemonstrationSet:
             **{name: getattr(self, name)[keep] for name in _ARRAYS},
             metadata=dict(self.metadata, episodes_used=count))
 
-    def save(self, path) -> None:
-        """Write the set to a .safetensors file."""
+    def _arrays(self):
+        """Return the arrays and the metadata that the .safetensors form holds."""
         arrays = {name: np.ascontiguousarray(getattr(self, name)) for name in _ARRAYS}
         arrays['next_action_valid'] = arrays['next_action_valid'].astype(np.uint8)
         arrays['terminal'] = arrays['terminal'].astype(np.uint8)
@@ -94,8 +94,17 @@ class DemonstrationSet:
         mean, std = self.observation_statistics()
         arrays['observation_mean'] = mean.astype(np.float32)
         arrays['observation_std'] = std.astype(np.float32)
-        meta = {'format': DATASET_FORMAT, 'metadata': json.dumps(self.metadata)}
+        return arrays, {'format': DATASET_FORMAT, 'metadata': json.dumps(self.metadata)}
+
+    def save(self, path) -> None:
+        """Write the set to a .safetensors file."""
+        arrays, meta = self._arrays()
         save_file(arrays, str(path), metadata=meta)
+
+    def to_bytes(self) -> bytes:
+        """Return the .safetensors bytes that save() writes (the replay node publishes them)."""
+        arrays, meta = self._arrays()
+        return save(arrays, metadata=meta)
 
     @classmethod
     def load(cls, path) -> 'DemonstrationSet':
@@ -105,13 +114,35 @@ class DemonstrationSet:
             raise FileNotFoundError(f'no demonstration file at {path}')
         with safe_open(str(path), framework='numpy') as handle:
             meta = handle.metadata() or {}
+        return cls._from_arrays(meta, lambda: load_file(str(path)), str(path))
+
+    @classmethod
+    def from_bytes(cls, data: bytes, source: str = 'the message') -> 'DemonstrationSet':
+        """Parse the bytes of to_bytes (or of a saved file); raise ValueError if they are not."""
+        try:
+            size = int.from_bytes(data[:8], 'little')
+            header = json.loads(bytes(data[8:8 + size])) if 0 < size <= len(data) - 8 else None
+        except ValueError:
+            header = None
+        if not isinstance(header, dict):
+            raise ValueError(f'{source} is not safetensors data')
+        meta = header.get('__metadata__')
+        meta = meta if isinstance(meta, dict) else {}
+        try:
+            return cls._from_arrays(meta, lambda: load(bytes(data)), source)
+        except SafetensorError as err:
+            raise ValueError(f'{source} is not valid safetensors data: {err}') from None
+
+    @classmethod
+    def _from_arrays(cls, meta, read, source) -> 'DemonstrationSet':
+        """Build a set from safetensors metadata and read() -> arrays, checking the format."""
         if meta.get('format') != DATASET_FORMAT:
-            raise ValueError(f'{path} is not a csil_ros demonstration set (format '
+            raise ValueError(f'{source} is not a csil_ros demonstration set (format '
                              f'{meta.get("format")!r}, expected {DATASET_FORMAT!r})')
-        arrays = load_file(str(path))
+        arrays = read()
         missing = [name for name in _ARRAYS if name not in arrays]
         if missing:
-            raise ValueError(f'{path} lacks the arrays {missing}')
+            raise ValueError(f'{source} lacks the arrays {missing}')
         values = {name: arrays[name] for name in _ARRAYS}
         for name in ('next_action_valid', 'terminal', 'truncated'):
             values[name] = values[name].astype(bool)
