@@ -13,6 +13,8 @@ Arrays go into message fields as ``array.array`` built from bytes and come out w
 import array
 import json
 
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String, UInt8MultiArray
@@ -27,6 +29,7 @@ LEARNER_STATUS_TOPIC = '/csil/learner/status'
 REPLAY_STATUS_TOPIC = '/csil/replay/status'
 # Relative: each policy node reports its own robot's episodes.
 EPISODES_TOPIC = 'policy/episodes'
+DIAGNOSTICS_TOPIC = '/diagnostics'
 
 # Weights and the demonstration set: the newest value is all that matters, and a node that starts
 # (or restarts) late must get it at once without asking, hence TRANSIENT_LOCAL with depth 1.
@@ -163,3 +166,17 @@ def json_from_message(msg: String, cap: int = 65536) -> dict:
     if not isinstance(value, dict):
         raise ValueError(f'expected a JSON object, got {type(value).__name__}')
     return value
+
+
+def diagnostics_message(stamp_ns: int, name: str, level, text: str, values: dict,
+                        hardware_id: str = '') -> DiagnosticArray:
+    """
+    Return a DiagnosticArray with one status.
+
+    level: DiagnosticStatus.OK, WARN or ERROR; values: {key: value}, each shown with str().
+    """
+    status = DiagnosticStatus(level=level, name=name, message=text, hardware_id=hardware_id)
+    status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    return msg
