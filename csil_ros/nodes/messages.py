@@ -49,6 +49,11 @@ STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 
+# /diagnostics, as every ROS 2 driver publishes it.
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
 # Transition flags (the 'flags' column, a bit field).
 TERMINAL = 1  # the episode ended in a true terminal state: no bootstrap from next_observation
 TRUNCATED = 2  # the episode ended at a time limit (or a reset): bootstrap from next_observation
