@@ -1,0 +1,322 @@
+"""
+The learner node as a real process over real DDS, with this test in the replay node's role.
+
+The stand-in (plain rclpy) publishes a tiny push-sized demonstration set latched, keeps stream
+rows like a replay store and answers /csil/replay/request with the rows after `after`. The
+learner runs with small networks and 50 pretraining steps so that a run takes seconds.
+"""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+from csil_ros.core.data import transitions_from_episodes
+from csil_ros.core.rate_limiter import RateLimiter
+from csil_ros.core.serialization import policy_info
+from csil_ros.nodes.learner_parameters import FIELD_DOCS, learner_config, PARAMETERS
+from csil_ros.nodes.learner_stream import EpisodeScores, StreamTracker
+from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
+                                     EVALUATION, LATCHED_QOS,
+                                     LEARNER_STATUS_TOPIC, REPLAY_REQUEST_TOPIC,
+                                     REPLAY_STREAM_TOPIC, rows_message, STATUS_QOS,
+                                     STREAM_HEADER, STREAM_QOS, transition_row, TRUNCATED,
+                                     WEIGHTS_TOPIC)
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+DOMAIN_ID = 190 + os.getpid() % 40
+ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'OMP_NUM_THREADS': '1'}
+OBS_DIM, ACTION_DIM = 16, 3
+MIN_ONLINE = 40
+EPISODE_STEPS = 20
+# The nested params file form: `bc: {steps: 50}` is the parameter bc.steps.
+TINY = {'policy': {'hidden_sizes': [32, 32], 'num_features': 32},
+        'critic': {'hidden_size': 32},
+        'bc': {'steps': 50, 'batch_size': 32},
+        'critic_pretrain': {'steps': 50, 'batch_size': 32},
+        'replay': {'online_batch_size': 32, 'demo_batch_size': 32},
+        'min_online_transitions': MIN_ONLINE, 'insert_tolerance': 0,
+        'publish_every_updates': 20, 'publish_every_s': 0.0, 'checkpoint_every_updates': 50,
+        'metrics_every_updates': 10, 'status_period_s': 0.1, 'resync_period_s': 0.5,
+        'torch_threads': 1}
+
+
+def demonstrations():
+    """Return a small random push-sized demonstration set."""
+    rng = np.random.default_rng(0)
+    return transitions_from_episodes([
+        {'observations': rng.normal(size=(31, OBS_DIM)),
+         'actions': np.tanh(rng.normal(size=(30, ACTION_DIM))), 'terminal': False}
+        for _ in range(4)])
+
+
+def stream_rows(first_seq, count, evaluation_episode=None):
+    """Return `count` stream rows from replay_seq `first_seq`, episodes of EPISODE_STEPS."""
+    rng = np.random.default_rng(first_seq)
+    rows = []
+    for seq in range(first_seq, first_seq + count):
+        episode, step = divmod(seq - 1, EPISODE_STEPS)
+        flags = TRUNCATED if step == EPISODE_STEPS - 1 else 0
+        if episode == evaluation_episode:
+            flags |= EVALUATION
+        row = transition_row(0, seq - 1, episode, step, 1, flags, rng.normal(size=OBS_DIM),
+                             np.tanh(rng.normal(size=ACTION_DIM)), rng.normal(size=OBS_DIM))
+        rows.append(np.concatenate(([seq], row)))
+    return np.stack(rows)
+
+
+class LearnerProcess:
+    """`python -m csil_ros.nodes.learner_node` with a params file, output to a temporary file."""
+
+    def __init__(self, run_dir, **overrides):
+        """Write the params file and start the node on the test domain."""
+        values = {**TINY, 'run_dir': str(run_dir), **overrides}
+        self.params = Path(run_dir).with_suffix('.params.yaml')
+        self.params.write_text(yaml.safe_dump({'learner': {'ros__parameters': values}}))
+        self.log = tempfile.TemporaryFile(mode='w+')
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'csil_ros.nodes.learner_node', '--ros-args',
+             '--params-file', str(self.params)],
+            cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def output(self):
+        """Return what the process printed so far."""
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self, sig=signal.SIGINT, timeout=15.0):
+        """Send `sig`, wait for the exit (kill after `timeout`); return (code, seconds, output)."""
+        start = time.monotonic()
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+        try:
+            code = self.process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=10)
+            code = None
+        return code, time.monotonic() - start, self.output()
+
+
+class ReplayStandIn:
+    """A plain rclpy node playing the replay node: demonstrations, stream, request answers."""
+
+    def __init__(self, demos_path):
+        """Publish the demonstrations latched; record weights, status and requests."""
+        self._saved = {key: os.environ.get(key) for key in ROS_ENV}
+        os.environ.update(ROS_ENV)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
+        self.node = rclpy.create_node('replay_stand_in', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.store = np.zeros((0, len(STREAM_HEADER) + 2 * OBS_DIM + ACTION_DIM))
+        self.weights, self.status, self.requests = [], [], []
+        node = self.node
+        self.demos = node.create_publisher(UInt8MultiArray, DEMONSTRATIONS_TOPIC, LATCHED_QOS)
+        self.demos.publish(bytes_message(Path(demos_path).read_bytes()))
+        self.stream = node.create_publisher(Float64MultiArray, REPLAY_STREAM_TOPIC, STREAM_QOS)
+        node.create_subscription(UInt8MultiArray, WEIGHTS_TOPIC, lambda msg: self.weights.append(
+            policy_info(bytes_from_message(msg)).version), LATCHED_QOS)
+        node.create_subscription(String, LEARNER_STATUS_TOPIC, lambda msg: self.status.append(
+            json.loads(msg.data)), STATUS_QOS)
+        node.create_subscription(String, REPLAY_REQUEST_TOPIC, self._on_request, STATUS_QOS)
+        self.episodes = node.create_publisher(String, 'policy/episodes', STATUS_QOS)
+
+    def _on_request(self, msg):
+        after = json.loads(msg.data)['after']
+        self.requests.append(after)
+        self._send(self.store[self.store[:, 0] > after])
+
+    def _send(self, rows):
+        for start in range(0, len(rows), 1024):
+            self.stream.publish(rows_message(rows[start:start + 1024], OBS_DIM, ACTION_DIM,
+                                             STREAM_HEADER))
+
+    def add(self, rows, publish=True):
+        """Store rows; publish them live (a dropped one is sent only when asked for)."""
+        self.store = np.concatenate((self.store, rows))
+        if publish:
+            self._send(rows)
+
+    def spin_until(self, predicate, timeout=20.0):
+        """Process callbacks until `predicate()` holds; return False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def latest(self, key, default=None):
+        """Return the newest status value of `key`."""
+        return self.status[-1][key] if self.status else default
+
+    def close(self):
+        """Destroy the node and shut its context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        for key, value in self._saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+@pytest.fixture
+def stand_in(tmp_path):
+    """Yield a ReplayStandIn with demonstrations published."""
+    path = tmp_path / 'demos.safetensors'
+    demonstrations().save(path)
+    replay = ReplayStandIn(path)
+    yield replay
+    replay.close()
+
+
+def _stopped_cleanly(learner, sig=signal.SIGINT, within=10.0):
+    code, seconds, output = learner.stop(sig)
+    assert code == 0, f'exit {code} after {signal.Signals(sig).name}:\n{output}'
+    assert 'Traceback' not in output, output
+    assert seconds < within, f'took {seconds:.1f} s to stop:\n{output}'
+    assert learner.process.poll() is not None
+
+
+def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    limiter = RateLimiter(1.0, MIN_ONLINE)
+    # The stream began before the learner: 100 rows it never saw, one evaluation episode.
+    stand_in.add(stream_rows(1, 100, evaluation_episode=2))
+    online_rows = 100 - EPISODE_STEPS
+    learner = LearnerProcess(run_dir)
+    try:
+        assert stand_in.spin_until(lambda: stand_in.weights, 60.0), learner.output()
+        assert stand_in.weights[0] == 1  # the BC policy, before critic pretraining ends
+        assert stand_in.spin_until(lambda: stand_in.requests)
+        assert stand_in.requests[0] == 0  # a late learner asks for the whole history
+        assert stand_in.spin_until(lambda: stand_in.latest('updates', 0) >= 20
+                                   and max(stand_in.weights) > 1), learner.output()
+        assert stand_in.spin_until(
+            lambda: stand_in.latest('online_transitions') == online_rows
+            and stand_in.latest('updates') == limiter.allowed_updates(online_rows))
+        assert stand_in.latest('evaluation_transitions') == EPISODE_STEPS
+        assert stand_in.latest('phase') == 'finetune'
+        assert stand_in.latest('last_replay_seq') == 100
+        # Paced: accept_until is the count that allows the next update (tolerance 0).
+        assert stand_in.latest('accept_until') == online_rows + 1
+        # Live rows with one lost in transit: the learner asks for it and catches up.
+        more = stream_rows(101, 60)
+        stand_in.add(more[:10])
+        stand_in.add(more[10:11], publish=False)
+        stand_in.add(more[11:])
+        total = online_rows + 60
+        assert stand_in.spin_until(lambda: stand_in.latest('online_transitions') == total
+                                   and stand_in.latest('updates') == limiter.allowed_updates(
+                                       total)), learner.output()
+        assert 110 in stand_in.requests  # after = the last replay_seq held before the gap
+        assert all(s['updates'] <= limiter.allowed_updates(s['online_transitions'])
+                   for s in stand_in.status)
+        assert stand_in.weights == sorted(stand_in.weights)
+        _stopped_cleanly(learner, signal.SIGTERM)
+    finally:
+        learner.stop()
+    first_run = {'updates': stand_in.latest('updates'), 'version': max(stand_in.weights)}
+    assert (run_dir / 'checkpoint.pt').is_file()
+    assert policy_info((run_dir / 'policy.safetensors').read_bytes()).version >= \
+        first_run['version']
+    assert list((run_dir / 'tensorboard').glob('events.out.tfevents.*'))
+
+    # Restart: no pretraining, the replay refilled from 0 without counting twice, a higher
+    # version, and 20 updates per transition so that it trains when the signal comes.
+    stand_in.status.clear()
+    requests = len(stand_in.requests)
+    versions = len(stand_in.weights)
+    learner = LearnerProcess(run_dir, updates_per_transition=20.0)
+    try:
+        assert stand_in.spin_until(lambda: len(stand_in.weights) > versions, 60.0), \
+            learner.output()
+        assert stand_in.weights[versions] > first_run['version']
+        assert stand_in.spin_until(lambda: len(stand_in.requests) > requests)
+        assert stand_in.requests[requests] == 0
+        assert stand_in.spin_until(lambda: stand_in.latest('updates', 0) >
+                                   first_run['updates'] + 20), learner.output()
+        assert stand_in.latest('online_transitions') == total
+        assert stand_in.latest('phase') == 'finetune'
+        assert not {'bc', 'critic_pretrain'} & {s['phase'] for s in stand_in.status}
+        _stopped_cleanly(learner, signal.SIGINT, within=5.0)
+    finally:
+        learner.stop()
+
+
+def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):
+    learner = LearnerProcess(tmp_path / 'run', bc={'steps': 10**7, 'batch_size': 32})
+    try:
+        assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'bc', 60.0), \
+            learner.output()
+        _stopped_cleanly(learner, signal.SIGINT, within=5.0)
+    finally:
+        learner.stop()
+    assert not (tmp_path / 'run' / 'checkpoint.pt').exists()
+    assert not stand_in.weights
+
+
+def test_bad_parameters_exit_1_with_the_reason(tmp_path):
+    learner = LearnerProcess(tmp_path / 'run', method='sac')
+    try:
+        code = learner.process.wait(timeout=30.0)
+    finally:
+        learner.stop()
+    assert code == 1 and 'environment reward' in learner.output(), learner.output()
+
+
+def test_parameter_table_covers_every_config_field_with_units_and_ranges():
+    defaults = {name: entry[0] for name, entry in PARAMETERS.items()}
+    config = learner_config(defaults)
+    assert config.replay.min_online_transitions == defaults['min_online_transitions']
+    assert config.bc.steps == defaults['bc.steps'] and config.policy.hidden_sizes == (256, 256)
+    assert set(FIELD_DOCS) <= set(PARAMETERS)
+    for name, (default, text, limits, read_only) in PARAMETERS.items():
+        assert text and read_only, name
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            assert limits is not None and limits[0] <= default <= limits[1], name
+    tiny = learner_config({**defaults, 'bc.steps': 7, 'policy.hidden_sizes': [8],
+                           'device': 'auto'})
+    assert tiny.bc.steps == 7 and tiny.policy.hidden_sizes == (8,)
+    assert tiny.device in ('cpu', 'cuda')
+
+
+def test_tracker_keeps_order_drops_duplicates_and_stops_at_gaps():
+    limiter, taken = RateLimiter(1.0, 1), []
+    tracker = StreamTracker(limiter, taken.append, counted_through=3)  # resumed at seq 3
+    rows = stream_rows(1, 10, evaluation_episode=None)
+    assert tracker.accept(rows[[1, 0, 2, 2]]) is None  # reordered, duplicated
+    assert tracker.last_held == 3 and tracker.duplicates == 1
+    assert limiter.inserts == 0  # counted before the restart
+    assert tracker.accept(rows[[3, 4, 6, 7]]) == 5  # seq 7 missing: ask after 5
+    assert tracker.last_held == 5 and limiter.inserts == 2 and tracker.gaps == 1
+    assert tracker.accept(rows[5:]) is None and tracker.last_held == 10
+    assert np.concatenate(taken)[:, 0].tolist() == list(range(1, 11))
+    assert tracker.snapshot() == {'replay_seq': 10, 'inserts': 7, 'updates': 0}
+
+
+def test_episode_scores_pair_rewards_with_reported_returns():
+    scores = EpisodeScores(OBS_DIM, ACTION_DIM, window=5)
+    finished = scores.add_rows(stream_rows(1, 3 * EPISODE_STEPS + 5))
+    assert [key for key, _, _ in finished] == [(0, 0), (0, 1), (0, 2)]
+    assert finished[0][1].shape == (EPISODE_STEPS, OBS_DIM)
+    assert finished[0][2].shape == (EPISODE_STEPS, ACTION_DIM)
+    for episode in range(3):
+        scores.add_score((0, episode), float(episode))
+        scores.add_report({'robot': 0, 'episode': episode, 'return': 2.0 * episode + 1.0})
+    assert scores.correlation() == pytest.approx(1.0)
