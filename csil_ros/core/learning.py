@@ -52,7 +52,8 @@ class Learner:
             method=config.method, alpha=alpha, prior_log_prob=uniform_prior_log_prob(action_dim),
             beta=ft.beta, gamma=ft.discount, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
             refine_reward=ft.refine_reward, log_ratio_floor=ft.online_log_ratio_floor,
-            max_value=MAX_REWARD / (1.0 - ft.discount), target_entropy=-float(action_dim))
+            max_value=MAX_REWARD / (1.0 - ft.discount), target_entropy=-float(action_dim),
+            reward_in_q=ft.reward_in_q)
 
         torch.manual_seed(config.seed)  # network initialisation
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed + 1)
@@ -100,11 +101,12 @@ class Learner:
         """Return the actor, the policy that is deployed."""
         return self.nets.actor
 
-    def pretrain_policy(self, steps: int = None, progress: bool = True, on_metrics=None) -> dict:
+    def pretrain_policy(self, steps: int = None, progress: bool = True, on_metrics=None,
+                        log_every: int = 500) -> dict:
         """Phase 1: faithful BC of the actor on the demonstrations."""
         steps = self.config.bc.steps if steps is None else steps
         metrics = bc.train_bc(self.nets.actor, self.demo_replay, self.config.bc,
-                              self.index_generator, steps, progress, on_metrics)
+                              self.index_generator, steps, progress, on_metrics, log_every)
         self.counters['bc_steps'] += steps
         return metrics
 
