@@ -18,7 +18,8 @@ import time
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.rate_limiter import RateLimiter
 from csil_ros.core.serialization import policy_info
-from csil_ros.nodes.learner_parameters import FIELD_DOCS, learner_config, PARAMETERS
+from csil_ros.nodes.learner_parameters import (config_fields, FIELD_DOCS, learner_config,
+                                               PARAMETERS)
 from csil_ros.nodes.learner_stream import EpisodeScores, StreamTracker
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
                                      EVALUATION, LATCHED_QOS,
@@ -285,7 +286,7 @@ def test_parameter_table_covers_every_config_field_with_units_and_ranges():
     config = learner_config(defaults)
     assert config.replay.min_online_transitions == defaults['min_online_transitions']
     assert config.bc.steps == defaults['bc.steps'] and config.policy.hidden_sizes == (256, 256)
-    assert set(FIELD_DOCS) <= set(PARAMETERS)
+    assert set(FIELD_DOCS) == set(config_fields())  # every field described, nothing stale
     for name, (default, text, limits, read_only) in PARAMETERS.items():
         assert text and read_only, name
         if isinstance(default, (int, float)) and not isinstance(default, bool):

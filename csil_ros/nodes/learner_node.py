@@ -20,7 +20,6 @@ import argparse
 from pathlib import Path
 import signal
 import sys
-import tempfile
 import threading
 import time
 
@@ -31,24 +30,27 @@ from csil_ros.core.runtime import set_torch_threads
 from csil_ros.nodes.learner_parameters import learner_config, PARAMETERS, run_paths
 from csil_ros.nodes.learner_worker import LearnerWorker, WorkerSettings
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
+                                     diagnostics_message, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                      json_from_message, json_message, LATCHED_QOS, LayoutError,
                                      LEARNER_STATUS_TOPIC, REPLAY_REQUEST_TOPIC,
                                      REPLAY_STATUS_TOPIC, REPLAY_STREAM_TOPIC,
                                      rows_from_message, STATUS_QOS, STREAM_HEADER, STREAM_QOS,
                                      WEIGHTS_TOPIC)
 from csil_ros.nodes.parameters import declare, help_text
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 
 MAX_DEMONSTRATION_BYTES = 1 << 30  # a demonstration set is bigger than any policy
-REQUEST_REPEAT_S = 1.0  # the same gap request is not repeated sooner (the answer is on its way)
+# Gap requests go out at most this often: the replay node answers a request by sending from its
+# `after` on, replacing what it was sending that learner, so during a refill (live rows arrive
+# ahead of the refilled ones and look like gaps) one request a second keeps it going.
+REQUEST_REPEAT_S = 1.0
 JOIN_TIMEOUT_S = 120.0  # the worker's final checkpoint must be written within this
 
 
@@ -80,15 +82,15 @@ class LearnerNode(Node):
         self.worker = None
         self.counts = {'layout_errors': 0, 'requests': 0, 'ignored_before_demonstrations': 0}
         self._heard = False  # a stream message arrived since the last resync tick
-        self._requested = (None, 0.0)  # after, time of the last request
+        self._requested_at = 0.0  # time of the last request
         self._announced = 0  # accept_until of the last status
         self._status_lock = threading.Lock()  # status goes out from the executor and the worker
 
         self._weights = self.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
         self._status = self.create_publisher(String, LEARNER_STATUS_TOPIC, STATUS_QOS)
         self._request = self.create_publisher(String, REPLAY_REQUEST_TOPIC, STATUS_QOS)
-        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                                  QoSProfile(depth=10))
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                                  DIAGNOSTICS_QOS)
         self.create_subscription(UInt8MultiArray, DEMONSTRATIONS_TOPIC, self._on_demonstrations,
                                  LATCHED_QOS)
         self.create_subscription(Float64MultiArray, REPLAY_STREAM_TOPIC, self._on_stream,
@@ -114,11 +116,8 @@ class LearnerNode(Node):
                                    'the set it started with')
             return
         try:
-            with tempfile.NamedTemporaryFile(suffix='.safetensors') as handle:
-                handle.write(bytes_from_message(msg, MAX_DEMONSTRATION_BYTES))
-                handle.flush()
-                demos = DemonstrationSet.load(handle.name)
-        except (OSError, ValueError) as err:
+            demos = DemonstrationSet.from_bytes(bytes_from_message(msg, MAX_DEMONSTRATION_BYTES))
+        except ValueError as err:
             self.get_logger().error(f'refused the demonstration set: {err}')
             return
         self.get_logger().info(
@@ -160,10 +159,9 @@ class LearnerNode(Node):
 
     def _send_request(self, after, force=False):
         now = time.monotonic()
-        if not force and self._requested[0] == after and \
-                now - self._requested[1] < REQUEST_REPEAT_S:
+        if not force and now - self._requested_at < REQUEST_REPEAT_S:
             return
-        self._requested = (after, now)
+        self._requested_at = now
         self.counts['requests'] += 1
         self._request.publish(json_message({'learner': self.get_name(), 'after': int(after)}))
 
@@ -234,12 +232,9 @@ class LearnerNode(Node):
         elif self.counts['layout_errors']:
             level = DiagnosticStatus.WARN
             text += f', {self.counts["layout_errors"]} refused stream messages'
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: {self.config.method}',
-                                  message=text, hardware_id=self.config.device)
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in fields.items()]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics.publish(msg)
+        self._diagnostics.publish(diagnostics_message(
+            self.get_clock().now().nanoseconds, f'{self.get_name()}: {self.config.method}',
+            level, text, fields, hardware_id=self.config.device))
 
     def failed(self) -> bool:
         """Return whether the worker ended with an error."""

@@ -2,8 +2,8 @@
 The learner node's parameter table: node settings, then every CSIL field as a dotted parameter.
 
 The CSIL hyperparameters are generated from the dataclasses of csil_ros/core/config.py (their
-defaults, and the description table below, which must name every field: a missing or stale
-entry fails at import), so the node cannot drift from the core. A params file nests them
+defaults, and the description table below, which a test holds to exactly the fields), so the
+node cannot drift from the core. A params file nests them
 (``bc: {steps: 10000}`` is the parameter ``bc.steps``); ``learner_config`` turns the values
 back into a LearnerConfig with learner_config_from_dict.
 """
@@ -125,24 +125,21 @@ def _default(spec):
     return list(value) if isinstance(value, tuple) else value
 
 
+def config_fields() -> dict:
+    """Return {dotted name: dataclass field} of every LearnerConfig field a parameter carries."""
+    entries = {spec.name: spec for spec in fields(LearnerConfig)
+               if spec.name not in SECTIONS and spec.name not in NODE_PARAMETERS}
+    entries.update({f'{section}.{spec.name}': spec for section, cls in SECTIONS.items()
+                    for spec in fields(cls)})
+    return {name: spec for name, spec in entries.items() if name not in NODE_OWNED_FIELDS}
+
+
 def _generated_parameters() -> dict:
-    table, documented = {}, set(FIELD_DOCS)
-    top = [spec for spec in fields(LearnerConfig)
-           if spec.name not in SECTIONS and spec.name not in NODE_PARAMETERS]
-    entries = [(spec.name, spec) for spec in top]
-    entries += [(f'{section}.{spec.name}', spec) for section, cls in SECTIONS.items()
-                for spec in fields(cls)]
-    for name, spec in entries:
-        if name in NODE_OWNED_FIELDS:
-            continue
-        if name not in FIELD_DOCS:
-            raise KeyError(f'LearnerConfig field {name!r} has no entry in FIELD_DOCS')
-        documented.discard(name)
-        text, limits = FIELD_DOCS[name]
-        table[name] = (_default(spec), text, limits, True)
-    if documented:
-        raise KeyError(f'FIELD_DOCS names fields LearnerConfig does not have: {documented}')
-    return table
+    # A field without an entry in FIELD_DOCS still becomes a parameter (a new core option must
+    # not break the node); test_learner_node checks that the table and the fields agree.
+    return {name: (_default(spec), *FIELD_DOCS.get(
+                name, (f'LearnerConfig field {name} (csil_ros/core/config.py)', None)), True)
+            for name, spec in config_fields().items()}
 
 
 PARAMETERS = {**NODE_PARAMETERS, **_generated_parameters()}
