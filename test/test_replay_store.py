@@ -61,6 +61,18 @@ def test_round_trip_across_segments(tmp_path):
             store.append(np.zeros((2, WIDTH + 1)))
 
 
+def test_many_segments_are_read_with_few_descriptors(tmp_path):
+    with open_store(tmp_path, segment_records=2) as store:
+        store.append(expected_rows(1, 81))
+        before = len(os.listdir('/proc/self/fd'))
+        for _ in range(2):
+            seqs, rows = store.read_after(0, 100)
+            assert seqs.tolist() == list(range(1, 82))
+            assert np.array_equal(rows, expected_rows(1, 81))
+        assert len(os.listdir('/proc/self/fd')) - before <= 16
+    assert len(segments(tmp_path)) == 41
+
+
 def test_reopen_continues_numbering_and_rebuilds_robots(tmp_path):
     rows = np.concatenate([expected_rows(1, 4, robot=0), expected_rows(5, 3, robot=7)])
     rows[4:, 1] = [0, 1, 5]  # robot 7: seqs 0, 1, then 5 (2, 3, 4 never arrived)

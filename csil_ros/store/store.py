@@ -33,6 +33,7 @@ import numpy as np
 
 STORE_FORMAT = 'csil_ros.store/1'
 MANIFEST = 'manifest.json'
+_READ_FDS = 16  # segments kept open for reading (a history with many small segments)
 # Leading scalar columns of a transition row (csil_ros/nodes/README.md, messages.py).
 TRANSITION_HEADER = ('robot', 'seq', 'episode', 'step', 'policy_version', 'flags')
 
@@ -300,9 +301,12 @@ class TransitionStore:
         self._unsynced = 0
 
     def _read_fd(self, segment) -> int:
-        fd = self._read_fds.get(segment.first_seq)
+        fd = self._read_fds.pop(segment.first_seq, None)
         if fd is None:  # a descriptor stays valid when its file is renamed by sealing
-            fd = self._read_fds[segment.first_seq] = os.open(segment.path, os.O_RDONLY)
+            if len(self._read_fds) >= _READ_FDS:
+                os.close(self._read_fds.pop(next(iter(self._read_fds))))
+            fd = os.open(segment.path, os.O_RDONLY)
+        self._read_fds[segment.first_seq] = fd  # last used last: the first is the oldest
         return fd
 
     def read_after(self, seq: int, limit: int):
