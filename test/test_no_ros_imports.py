@@ -1,5 +1,5 @@
 """
-csil_ros/core and sim_bridge/tasks must run without ROS: no ROS import, static or at run time.
+csil_ros/core, csil_ros/store and sim_bridge/tasks must run without ROS: no ROS import, static or at run time.
 
 The algorithm and the simulated tasks are used by the single-process reference loop, by the
 benchmarks and by tests on machines that have no ROS at all; only the node layer may talk ROS.
@@ -18,7 +18,7 @@ import textwrap
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ROS_FREE_DIRS = ('csil_ros/core', 'sim_bridge/tasks')
+ROS_FREE_DIRS = ('csil_ros/core', 'csil_ros/store', 'sim_bridge/tasks')
 
 
 def banned(module):
