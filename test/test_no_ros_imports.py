@@ -1,5 +1,5 @@
 """
-csil_ros/core, csil_ros/store and sim_bridge/tasks must run without ROS: no ROS import, static or at run time.
+csil_ros/core, csil_ros/store and sim_bridge/tasks run without ROS: no ROS import, static or dynamic.
 
 The algorithm and the simulated tasks are used by the single-process reference loop, by the
 benchmarks and by tests on machines that have no ROS at all; only the node layer may talk ROS.
