@@ -1,5 +1,5 @@
 """
-csil_ros/core, csil_ros/store and sim_bridge/tasks run without ROS: no ROS import, static or dynamic.
+csil_ros/core, csil_ros/store and sim_bridge/tasks run without ROS: no ROS import at all.
 
 The algorithm and the simulated tasks are used by the single-process reference loop, by the
 benchmarks and by tests on machines that have no ROS at all; only the node layer may talk ROS.
