@@ -16,17 +16,20 @@ import tempfile
 import time
 
 from csil_ros.core.data import transitions_from_episodes
+from csil_ros.core.learning import Learner
 from csil_ros.core.rate_limiter import RateLimiter
 from csil_ros.core.serialization import policy_info
 from csil_ros.nodes.learner_parameters import (config_fields, FIELD_DOCS, learner_config,
                                                PARAMETERS)
 from csil_ros.nodes.learner_stream import EpisodeScores, StreamTracker
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
-                                     EVALUATION, LATCHED_QOS,
+                                     DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, EVALUATION,
+                                     json_message, LATCHED_QOS,
                                      LEARNER_STATUS_TOPIC, REPLAY_REQUEST_TOPIC,
                                      REPLAY_STREAM_TOPIC, rows_message, STATUS_QOS,
                                      STREAM_HEADER, STREAM_QOS, transition_row, TRUNCATED,
                                      WEIGHTS_TOPIC)
+from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 import rclpy
@@ -123,7 +126,7 @@ class ReplayStandIn:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.store = np.zeros((0, len(STREAM_HEADER) + 2 * OBS_DIM + ACTION_DIM))
-        self.weights, self.status, self.requests = [], [], []
+        self.weights, self.status, self.requests, self.diagnostics = [], [], [], []
         node = self.node
         self.demos = node.create_publisher(UInt8MultiArray, DEMONSTRATIONS_TOPIC, LATCHED_QOS)
         self.demos.publish(bytes_message(Path(demos_path).read_bytes()))
@@ -133,7 +136,19 @@ class ReplayStandIn:
         node.create_subscription(String, LEARNER_STATUS_TOPIC, lambda msg: self.status.append(
             json.loads(msg.data)), STATUS_QOS)
         node.create_subscription(String, REPLAY_REQUEST_TOPIC, self._on_request, STATUS_QOS)
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda msg: [
+            self.diagnostics.append({kv.key: kv.value for kv in status.values})
+            for status in msg.status if status.name.startswith('learner')], DIAGNOSTICS_QOS)
         self.episodes = node.create_publisher(String, 'policy/episodes', STATUS_QOS)
+
+    def report_episodes(self, episodes):
+        """Publish policy/episodes reports (once the learner subscribes) with some returns."""
+        assert self.spin_until(lambda: self.episodes.get_subscription_count() > 0)
+        for episode in episodes:
+            self.episodes.publish(json_message({
+                'robot': 0, 'episode': episode, 'evaluation': False, 'success': False,
+                'return': float(episode % 3), 'steps': EPISODE_STEPS, 'policy_version': 1,
+                'env_steps': EPISODE_STEPS * (episode + 1)}))
 
     def _on_request(self, msg):
         after = json.loads(msg.data)['after']
@@ -194,18 +209,27 @@ def _stopped_cleanly(learner, sig=signal.SIGINT, within=10.0):
     assert learner.process.poll() is not None
 
 
+def _scalar_tags(folder):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    accumulator = EventAccumulator(str(folder))
+    accumulator.Reload()
+    return set(accumulator.Tags()['scalars'])
+
+
 def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_path):
     run_dir = tmp_path / 'run'
     limiter = RateLimiter(1.0, MIN_ONLINE)
     # The stream began before the learner: 100 rows it never saw, one evaluation episode.
     stand_in.add(stream_rows(1, 100, evaluation_episode=2))
     online_rows = 100 - EPISODE_STEPS
-    learner = LearnerProcess(run_dir)
+    # A slow status timer: pacing below must work through the status sent on each update.
+    learner = LearnerProcess(run_dir, status_period_s=1.0)
     try:
         assert stand_in.spin_until(lambda: stand_in.weights, 60.0), learner.output()
         assert stand_in.weights[0] == 1  # the BC policy, before critic pretraining ends
         assert stand_in.spin_until(lambda: stand_in.requests)
         assert stand_in.requests[0] == 0  # a late learner asks for the whole history
+        stand_in.report_episodes(range(8))  # the returns of every episode the test streams
         assert stand_in.spin_until(lambda: stand_in.latest('updates', 0) >= 20
                                    and max(stand_in.weights) > 1), learner.output()
         assert stand_in.spin_until(
@@ -226,8 +250,21 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
                                    and stand_in.latest('updates') == limiter.allowed_updates(
                                        total)), learner.output()
         assert 110 in stand_in.requests  # after = the last replay_seq held before the gap
+        # A paced producer: one transition whenever accept_until lets it (lockstep, tolerance
+        # 0); 30 of them within 15 s, where the 1 s status timer alone would take 30 s.
+        start, seq = time.monotonic(), 161
+        for _ in range(30):
+            assert stand_in.spin_until(lambda: stand_in.latest('accept_until') > total), \
+                learner.output()
+            stand_in.add(stream_rows(seq, 1))
+            seq, total = seq + 1, total + 1
+        assert time.monotonic() - start < 15.0
+        assert stand_in.spin_until(lambda: stand_in.latest('updates') ==
+                                   limiter.allowed_updates(total))
         assert all(s['updates'] <= limiter.allowed_updates(s['online_transitions'])
                    for s in stand_in.status)
+        assert stand_in.spin_until(lambda: any(
+            d.get('updates') == str(stand_in.latest('updates')) for d in stand_in.diagnostics))
         assert stand_in.weights == sorted(stand_in.weights)
         _stopped_cleanly(learner, signal.SIGTERM)
     finally:
@@ -236,7 +273,11 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
     assert (run_dir / 'checkpoint.pt').is_file()
     assert policy_info((run_dir / 'policy.safetensors').read_bytes()).version >= \
         first_run['version']
-    assert list((run_dir / 'tensorboard').glob('events.out.tfevents.*'))
+    scalars = _scalar_tags(run_dir / 'tensorboard')
+    assert {'bc/bc_mse', 'critic_pretrain/sq_bellman_error', 'finetune/critic_loss',
+            'finetune/reward_mean', 'learner/updates_per_s', 'learner/buffer_size',
+            'learner/weights_version', 'online/episode_coherent_reward_mean',
+            'online/reward_return_correlation'} <= scalars, scalars
 
     # Restart: no pretraining, the replay refilled from 0 without counting twice, a higher
     # version, and 20 updates per transition so that it trains when the signal comes.
@@ -270,6 +311,31 @@ def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path)
         learner.stop()
     assert not (tmp_path / 'run' / 'checkpoint.pt').exists()
     assert not stand_in.weights
+
+
+def test_pretrained_policy_is_version_1_and_a_wrong_one_exits_1(stand_in, tmp_path):
+    values = {name: entry[0] for name, entry in PARAMETERS.items()}
+    values.update({'policy.hidden_sizes': [32, 32], 'policy.num_features': 32, 'method': 'bc'})
+    policy = tmp_path / 'pretrained.safetensors'
+    policy.write_bytes(Learner(OBS_DIM, ACTION_DIM, learner_config(values),
+                               demonstrations()).export_policy(7))
+    learner = LearnerProcess(tmp_path / 'run', method='bc', pretrained_policy=str(policy))
+    try:
+        assert stand_in.spin_until(lambda: stand_in.weights and stand_in.latest('phase') ==
+                                   'done', 60.0), learner.output()
+        _stopped_cleanly(learner)
+    finally:
+        learner.stop()
+    published = policy_info((tmp_path / 'run' / 'policy.safetensors').read_bytes())
+    assert stand_in.weights == [1] and published.version == 1
+    assert published.sha256 == policy_info(policy.read_bytes()).sha256  # no BC step taken
+    learner = LearnerProcess(tmp_path / 'other', method='bc', pretrained_policy=str(policy),
+                             policy={'hidden_sizes': [32, 32], 'num_features': 64})
+    try:
+        code = learner.process.wait(timeout=60.0)
+    finally:
+        learner.stop()
+    assert code == 1 and 'architecture' in learner.output(), learner.output()
 
 
 def test_bad_parameters_exit_1_with_the_reason(tmp_path):
