@@ -26,7 +26,7 @@ import time
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.rate_limiter import RateLimiter
-from csil_ros.core.runtime import set_torch_threads
+from csil_ros.core.runtime import resolve_device, set_torch_threads
 from csil_ros.nodes.learner_parameters import learner_config, PARAMETERS, run_paths
 from csil_ros.nodes.learner_worker import LearnerWorker, WorkerSettings
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
@@ -63,6 +63,7 @@ class LearnerNode(Node):
         self.values = declare(self, PARAMETERS)
         self.config = learner_config(self.values)
         set_torch_threads(self.values['torch_threads'])
+        resolve_device(self.config.device)  # cuda asked for where there is none: fail now
         self.paths = run_paths(self.values['run_dir'])
         self.paths['root'].mkdir(parents=True, exist_ok=True)
         self.resume = None
