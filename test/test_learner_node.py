@@ -27,7 +27,8 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTR
                                      json_message, LATCHED_QOS,
                                      LEARNER_STATUS_TOPIC, REPLAY_REQUEST_TOPIC,
                                      REPLAY_STREAM_TOPIC, rows_message, STATUS_QOS,
-                                     STREAM_HEADER, STREAM_QOS, transition_row, TRUNCATED,
+                                     STREAM_HEADER, STREAM_QOS, transition_row,
+                                     TRANSITIONS_TOPIC, TRUNCATED,
                                      WEIGHTS_TOPIC)
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -114,10 +115,15 @@ class LearnerProcess:
 
 
 class ReplayStandIn:
-    """A plain rclpy node playing the replay node: demonstrations, stream, request answers."""
+    """
+    A plain rclpy node playing the replay node: demonstrations, stream, request answers.
+
+    Without a demonstration file it only listens (status, weights, diagnostics), beside the
+    real replay node.
+    """
 
     def __init__(self, demos_path):
-        """Publish the demonstrations latched; record weights, status and requests."""
+        """Publish the demonstrations latched, answer requests; record what the learner says."""
         self._saved = {key: os.environ.get(key) for key in ROS_ENV}
         os.environ.update(ROS_ENV)
         self.context = rclpy.Context()
@@ -128,14 +134,17 @@ class ReplayStandIn:
         self.store = np.zeros((0, len(STREAM_HEADER) + 2 * OBS_DIM + ACTION_DIM))
         self.weights, self.status, self.requests, self.diagnostics = [], [], [], []
         node = self.node
-        self.demos = node.create_publisher(UInt8MultiArray, DEMONSTRATIONS_TOPIC, LATCHED_QOS)
-        self.demos.publish(bytes_message(Path(demos_path).read_bytes()))
+        if demos_path is not None:
+            self.demos = node.create_publisher(UInt8MultiArray, DEMONSTRATIONS_TOPIC,
+                                               LATCHED_QOS)
+            self.demos.publish(bytes_message(Path(demos_path).read_bytes()))
         self.stream = node.create_publisher(Float64MultiArray, REPLAY_STREAM_TOPIC, STREAM_QOS)
         node.create_subscription(UInt8MultiArray, WEIGHTS_TOPIC, lambda msg: self.weights.append(
             policy_info(bytes_from_message(msg)).version), LATCHED_QOS)
         node.create_subscription(String, LEARNER_STATUS_TOPIC, lambda msg: self.status.append(
             json.loads(msg.data)), STATUS_QOS)
-        node.create_subscription(String, REPLAY_REQUEST_TOPIC, self._on_request, STATUS_QOS)
+        if demos_path is not None:  # else the real replay node answers
+            node.create_subscription(String, REPLAY_REQUEST_TOPIC, self._on_request, STATUS_QOS)
         node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda msg: [
             self.diagnostics.append({kv.key: kv.value for kv in status.values})
             for status in msg.status if status.name.startswith('learner')], DIAGNOSTICS_QOS)
@@ -299,6 +308,49 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
         _stopped_cleanly(learner, signal.SIGINT, within=5.0)
     finally:
         learner.stop()
+
+
+def test_with_the_real_replay_node(tmp_path):
+    demonstrations().save(tmp_path / 'demos.safetensors')
+    log = tempfile.TemporaryFile(mode='w+')
+    replay = subprocess.Popen(
+        [sys.executable, '-m', 'csil_ros.nodes.replay_node', '--ros-args',
+         '-p', f'store_dir:={tmp_path / "store"}',
+         '-p', f'demonstrations:={tmp_path / "demos.safetensors"}'],
+        cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=log, stderr=subprocess.STDOUT)
+    robot = ReplayStandIn(None)  # only its status and weights subscriptions, plus:
+    transitions = robot.node.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC, STREAM_QOS)
+    rows = stream_rows(1, 120)[:, 1:]  # transition rows of robot 0, seq 0..119
+
+    def send(part):
+        for row in part:
+            transitions.publish(rows_message(row[None], OBS_DIM, ACTION_DIM))
+
+    learner = None
+    try:
+        assert robot.spin_until(lambda: transitions.get_subscription_count() > 0, 30.0)
+        send(rows[:60])  # stored before the learner exists
+        learner = LearnerProcess(tmp_path / 'run')
+        assert robot.spin_until(lambda: robot.latest('online_transitions') == 60, 60.0), \
+            learner.output()
+        send(rows[60:])
+        assert robot.spin_until(lambda: robot.latest('online_transitions') == 120 and
+                                robot.latest('updates') == 120 - MIN_ONLINE + 1), \
+            learner.output()
+        assert robot.latest('last_replay_seq') == 120 and max(robot.weights) > 1
+        _stopped_cleanly(learner)
+    finally:
+        if learner is not None:
+            learner.stop()
+        robot.close()
+        replay.send_signal(signal.SIGINT)
+        try:
+            replay_code = replay.wait(timeout=15.0)
+        except subprocess.TimeoutExpired:
+            replay.kill()
+            replay_code = replay.wait(timeout=10)
+    log.seek(0)
+    assert replay_code == 0, log.read()
 
 
 def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):
