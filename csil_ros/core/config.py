@@ -94,6 +94,10 @@ class FinetuneConfig:
     jacobian_penalty: float = 1.0  # weight of sqrt(mean ||dQ/da||^2) on demo pairs
     refine_reward: bool = True  # CSIL's online reward refinement
     online_log_ratio_floor: float = -5.0  # clip in the KL estimator exp(-max(r, -5)) - 1 + r
+    # Deviation option (off = reference): the critic learns only C(s, a) = gamma E[V(s')] and
+    # the actor maximises r(s, a) + C(s, a) with r the reward model's coherent reward, whose
+    # sharp action dependence (pi_BC std ~0.03 on push) a critic learnt from samples misses.
+    reward_in_q: bool = False
     # SQIL / SAC temperature, tuned to a target entropy of -d (SAC's default); CSIL uses beta.
     entropy_init: float = 0.1
     entropy_learning_rate: float = 3e-4

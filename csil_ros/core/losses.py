@@ -30,14 +30,19 @@ def coherent_reward(log_q: torch.Tensor, prior_log_prob: float, alpha: float) ->
     return alpha * (log_q - prior_log_prob)
 
 
-def action_jacobian_penalty(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+def action_jacobian_penalty(q: torch.Tensor, action: torch.Tensor,
+                            rows: int = None) -> torch.Tensor:
     """
     Return sqrt(mean_b ||dQ(s_b, a_b)/da_b||^2); needs action.requires_grad and q from it.
 
     Q is evaluated per sample, so the gradient of sum(Q) is the per-sample Jacobian; the graph is
-    kept so that the penalty itself can be differentiated (sil/config.py, grad_norm_sf).
+    kept so that the penalty itself can be differentiated (sil/config.py, grad_norm_sf). When q
+    covers only the first `rows` rows of action (the demonstrations of a mixed batch), the mean
+    runs over those rows: the others have zero gradient and would shrink the penalty.
     """
     (grad,) = torch.autograd.grad(q.sum(), action, create_graph=True)
+    if rows is not None:
+        grad = grad[:rows]
     return torch.sqrt(grad.square().sum(-1).mean())
 
 

@@ -53,6 +53,9 @@ class UpdateSettings:
     log_ratio_floor: float
     max_value: float  # CSIL bound on V(s'): MAX_REWARD / (1 - gamma)
     target_entropy: float  # SAC / SQIL: -d
+    # CSIL option: the critic learns only the continuation C(s, a) = gamma E[V(s')] and
+    # Q = r(s, a) + C(s, a) adds the reward model's known reward (FinetuneConfig.reward_in_q).
+    reward_in_q: bool = False
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -63,6 +66,13 @@ def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 def _coherent_reward(model: nn.Module, obs, action, s: UpdateSettings) -> torch.Tensor:
     return losses.coherent_reward(model(obs).log_prob(action), s.prior_log_prob, s.alpha)
+
+
+def _frozen_call(module: nn.Module, *args) -> torch.Tensor:
+    """Call module with detached parameters: gradients reach only the inputs."""
+    frozen = {k: v.detach() for k, v in module.named_parameters()}
+    frozen.update(dict(module.named_buffers()))
+    return functional_call(module, frozen, args)
 
 
 def critic_pretrain_step(nets: Networks, critic_opt: torch.optim.Optimizer, demo: Batch,
@@ -76,10 +86,17 @@ def critic_pretrain_step(nets: Networks, critic_opt: torch.optim.Optimizer, demo
         valid = demo.next_action_valid.unsqueeze(-1)
         next_action = torch.where(valid, demo.next_action, proposed)
         next_value = nets.target_critic(demo.next_observation, next_action)
+        target_reward = reward
+        if s.reward_in_q:
+            # The critic is the continuation C: V(s') = r(s', a') + C(s', a'), no reward now.
+            next_value = next_value + _coherent_reward(
+                nets.reference, demo.next_observation, next_action, s)
+            target_reward = torch.zeros_like(reward)
         next_value = next_value.clamp(max=s.max_value)
     action = demo.action.detach().requires_grad_(True)
     q = nets.critic(demo.observation, action)
-    loss, metrics = losses.soft_bellman_loss(q, reward, demo.discount, s.gamma, next_value)
+    loss, metrics = losses.soft_bellman_loss(
+        q, target_reward, demo.discount, s.gamma, next_value)
     jacobian = losses.action_jacobian_penalty(q, action)
     loss = loss + s.jacobian_penalty * jacobian
     critic_opt.zero_grad(set_to_none=True)
@@ -141,9 +158,12 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
         reward = online.reward
 
     # Soft value of s' under the current policy, regularised towards the prior.
+    decomposed = coherent and s.reward_in_q
     with torch.no_grad():
         next_kl = next_log_pi - next_log_prior
         next_value = nets.target_critic(next_obs, next_a) - temperature * next_kl
+        if decomposed:
+            next_value = next_value + _coherent_reward(nets.reward_model, next_obs, next_a, s)
         if coherent:
             next_value = next_value.clamp(max=s.max_value)
 
@@ -151,21 +171,24 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
     action = action.detach().requires_grad_(True)
     q = nets.critic(obs, action)
     critic_loss, metrics = losses.soft_bellman_loss(
-        q, reward.detach(), discount, s.gamma, next_value)
+        q, torch.zeros_like(reward) if decomposed else reward.detach(), discount, s.gamma,
+        next_value)
     if coherent and s.refine_reward:
         refine, refine_metrics = losses.reward_refinement_loss(
             reward[:n_demo], reward[n_demo:], s.log_ratio_floor)
         critic_loss = critic_loss + refine
         metrics.update(refine_metrics)
     if coherent and n_demo:
-        jacobian = losses.action_jacobian_penalty(q[:n_demo], action)
+        jacobian = losses.action_jacobian_penalty(q[:n_demo], action, n_demo)
         critic_loss = critic_loss + s.jacobian_penalty * jacobian
         metrics['critic_action_grad_norm'] = jacobian.detach()
 
-    # Actor loss through a detached copy of the critic: its gradient reaches only the actor.
-    frozen = {k: v.detach() for k, v in nets.critic.named_parameters()}
-    frozen.update(dict(nets.critic.named_buffers()))
-    q_pi = functional_call(nets.critic, frozen, (obs, a_pi))
+    # Actor loss through detached copies of the critic (and reward model): its gradient
+    # reaches only the actor.
+    q_pi = _frozen_call(nets.critic, obs, a_pi)
+    if decomposed:
+        q_pi = q_pi + losses.coherent_reward(
+            _frozen_call(nets.reward_model, obs).log_prob(a_pi), s.prior_log_prob, s.alpha)
     policy_loss, actor_metrics = losses.actor_loss(q_pi, log_pi, log_prior, temperature)
     metrics.update(actor_metrics)
     total = critic_loss + policy_loss
