@@ -22,12 +22,17 @@ SECTION_ORDER = ('experiment', 'sim_bridge', 'replay', 'learner', 'policy')
 # node defaults. Demonstrations come from the bundled bags; the budget is sized for this
 # project's 2-core reference machine (README, "Two commands").
 EXPERIMENTS = {
-    'push': ('Default experiment: CSIL finetuning of the push task (10 bundled demonstrations).', {
+    'push': ('Default experiment: CSIL finetuning on the push task from 10 bundled demonstrations.', {
         'sim_bridge': {'task': 'push', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/push_demos_mcap'], 'contract': 'push',
                    'demo_episodes': 10},
-        'learner': {'method': 'csil'},
-        'policy': {'contract': 'push', 'trigger': 'observation', 'pace_to_learner': True},
+        # BC 10k steps: 10 demonstrations fit in fewer than the reference's 25k. Critic
+        # pretraining 20k SARSA steps: after 5k the critic was far below its fixed point and
+        # the online phase unlearned BC (README, "What the main job measures today").
+        'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
+                    'min_online_transitions': 2000},
+        'policy': {'contract': 'push', 'trigger': 'observation', 'pace_to_learner': True,
+                   'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 10000},
     }),
 }
 

@@ -40,9 +40,9 @@ class EvaluationBlock:
 class ExperimentMonitor(Node):
     """Collects episode reports of every robot and the latest learner and replay status."""
 
-    def __init__(self, namespaces, clock_start: float, now):
+    def __init__(self, namespaces, clock_start: float, now, context=None):
         """Subscribe to <namespace>/policy/episodes for each robot and the status topics."""
-        super().__init__('experiment')
+        super().__init__('experiment', context=context)
         self.now, self.clock_start = now, clock_start
         self.learner_status, self.replay_status = {}, {}
         self.collected = defaultdict(int)  # robot -> collected steps, from its reports

@@ -18,6 +18,7 @@ import time
 
 from csil_ros.experiment.monitor import ExperimentMonitor
 from csil_ros.experiment.processes import NodeSpec, ProcessGroup
+from csil_ros.nodes.messages import EPISODES_TOPIC
 from csil_ros.reference import results
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -32,6 +33,8 @@ NODE_MODULES = {
     'learner': 'csil_ros.nodes.learner_node',
 }
 POLL_S = 0.1  # spin granularity of the runner's loop
+SETTLE_QUIET_S = 2.5  # counts unchanged this long (> the replay's 1 s status period) = settled
+SETTLE_TIMEOUT_S = 30.0  # give up settling after this long (the summary says what it saw)
 
 
 def _raise_interrupt(signum, frame):
@@ -102,7 +105,15 @@ def resolved_parameters(sections: dict, run_dir: Path) -> dict:
     sections = {name: dict(values) for name, values in sections.items()}
     sections['replay']['store_dir'] = str(run_dir / 'replay')
     sections['learner']['run_dir'] = str(run_dir / 'learner')
+    namespaces = robot_namespaces(int(sections['experiment'].get('robots', 1)))
+    sections['learner']['episode_topics'] = [f'{ns}/{EPISODES_TOPIC}' for ns in namespaces]
+    sections['policy']['pace_robots'] = len(namespaces)
     return {f'/**/{name}': {'ros__parameters': sections[name]} for name in NODE_MODULES}
+
+
+def robot_namespaces(robots: int) -> list:
+    """Return the robots' namespaces: the root for one robot, /robot_0 ... for several."""
+    return [f'/robot_{k}' for k in range(robots)] if robots > 1 else ['']
 
 
 def domain_for(settings: ExperimentSettings) -> int:
@@ -137,8 +148,7 @@ class Experiment:
             ros_env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self.ros_env = ros_env
         self.group = ProcessGroup(run_dir / 'logs', ros_env)
-        self.namespaces = ([f'/robot_{k}' for k in range(settings.robots)]
-                           if settings.robots > 1 else [''])
+        self.namespaces = robot_namespaces(settings.robots)
 
     def _start_nodes(self):
         base = ['--params-file', str(self.params_file)]
@@ -212,6 +222,26 @@ class Experiment:
             blocks = monitor.complete_blocks(robots, self.eval_episodes)
             bar.set_postfix_str(self._postfix(status, blocks), refresh=False)
             if blocks and blocks[-1].env_steps >= self.budget:
+                self._settle(monitor, executor)
+                return
+
+    def _settle(self, monitor, executor):
+        """
+        After the final evaluation, wait until the replay and the learner agree on the count.
+
+        The policy nodes send nothing more; the counts in the summary are then final, not a
+        snapshot taken while transitions were still in flight.
+        """
+        deadline = time.monotonic() + SETTLE_TIMEOUT_S
+        last, stable_since = None, time.monotonic()
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=POLL_S)
+            self._check_alive()
+            replay = monitor.replay_status.get('last_replay_seq')
+            learner = monitor.learner_status.get('last_replay_seq')
+            if (replay, learner) != last:
+                last, stable_since = (replay, learner), time.monotonic()
+            elif replay == learner and time.monotonic() - stable_since > SETTLE_QUIET_S:
                 return
 
     def _postfix(self, status, blocks):
