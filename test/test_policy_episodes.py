@@ -122,17 +122,19 @@ def test_a_transition_goes_out_once_its_next_observation_is_known_not_final():
     assert following[:, 0].tolist() == [1, 2]
 
 
-def test_the_first_episode_is_held_until_an_event_names_it():
+@pytest.mark.parametrize('end_first', [False, True])
+def test_the_first_episode_is_held_until_an_event_names_it(end_first):
     bridge = Bridge(tracker(), announce=False)  # started after the bridge's first start event
     for _ in range(3):
         bridge.observe()
         bridge.answer()
     assert bridge.tracker.rows == []
-    bridge = Bridge(tracker(), announce=False)
+    bridge = Bridge(tracker(), end_first=end_first, announce=False)
     bridge.episode(5, 3)
     columns = bridge.take()[0]
     assert columns['episode'].tolist() == [5, 5, 5]
     assert columns['seq'].tolist() == [0, 1, 2]
+    assert columns['step'].tolist() == [0, 1, 2]
     bridge.episode(6, 2)
     assert bridge.take()[0]['episode'].tolist() == [5, 5, 5, 6, 6]
 

@@ -272,7 +272,7 @@ class EpisodeTracker:
             self._resync(f'start of episode {number} before the final observation of episode '
                          f'{episode.number}')
         elif episode.number is None and episode.count <= 1:
-            episode.number = number
+            self._name(episode, number)
         elif episode.number != number:
             self._resync(f'start of episode {number} during episode {episode.number} '
                          f'(observation {episode.count})')
@@ -293,9 +293,16 @@ class EpisodeTracker:
             self._resync(f'end of episode {number} after {steps} steps, but '
                          f'{episode.count} observations arrived')
         else:
-            episode.number, episode.steps = number, steps
-            episode.end = dict(fields, terminated=bool(terminated))
+            episode.steps, episode.end = steps, dict(fields, terminated=bool(terminated))
+            self._name(episode, number)
             self._advance(episode)
+
+    def _name(self, episode, number):
+        """Give `episode` its number and publish the transitions that waited for it."""
+        episode.number = number
+        for item in episode.held:
+            self._publish(number, episode.mode, item)
+        episode.held.clear()
 
     def _anchor(self, number):
         """Find the first observation of episode `number` from a start event, if certain."""
@@ -389,8 +396,6 @@ class EpisodeTracker:
         if not episode.recorded or episode.mode is None:
             self.counts['unrecorded_episodes'] += 1
             return None
-        for item in episode.held:
-            self._publish(episode.number, episode.mode, item)
         self.schedule.finished(episode.mode)
         end = episode.end
         self.reports.append({

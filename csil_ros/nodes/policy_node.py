@@ -1,0 +1,471 @@
+"""
+The policy node: robot observations -> commands, with hot-swapped weights, and transitions.
+
+    ros2 run csil_ros policy --ros-args -p contract:=push -p robot_id:=0
+
+The observation is built with the interface contract (csil_ros/contract) from the robot's
+topics, all relative names (the node runs in the robot's namespace) with the bridge's QoS. The
+command goes to the contract's action topic as std_msgs/Float64MultiArray in physical units,
+labelled with the commanded joints. Triggers:
+
+* ``observation``: act as soon as every observation topic delivered its message with a new
+  header stamp (a lockstep bridge steps once per command and waits for the next).
+* ``timer``: act at the control rate on the newest observation, as a real robot runs; a tick
+  without a new observation sends nothing (the robot holds its last command) and is counted.
+
+Weights arrive latched on /csil/policy_weights and are parsed on their own thread; the control
+path only swaps a reference at the safe point (``swap_at``). Bytes that do not parse, another
+architecture, NaN/inf, or a version not newer than the active one are refused and counted; the
+last good policy stays. Until the first weights arrive no command is sent. Collection episodes
+sample the policy, evaluation episodes use its mode tanh(loc). An observation with NaN/inf, or
+one that does not fit the contract, gets no command (the robot holds its last command).
+
+Every executed transition goes to /csil/transitions (csil_ros/nodes/episodes.py has the
+bookkeeping), every recorded episode to policy/episodes, and /diagnostics reports rates,
+latencies and counts about once a second.
+"""
+
+import argparse
+from collections import Counter
+import functools
+import importlib
+import json
+import queue
+import sys
+import threading
+import time
+
+from csil_ros.contract import compile_contract, ContractError, load_contract
+from csil_ros.contract.schema import MessageFeature
+from csil_ros.core.serialization import policy_from_bytes, policy_info, PolicyFormatError
+from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
+                                     EvaluationSchedule, StampedObservations)
+from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
+                                     DIAGNOSTICS_TOPIC, EPISODES_TOPIC, json_from_message,
+                                     json_message, LATCHED_QOS, LayoutError,
+                                     LEARNER_STATUS_TOPIC, rows_message, STATUS_QOS, STREAM_QOS,
+                                     TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
+from csil_ros.nodes.parameters import declare, help_text
+from csil_ros.nodes.paths import config_file
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+from sim_bridge.messages import command_message, QOS, stamp_ns
+from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
+import torch
+
+TRIGGERS = ('observation', 'timer')
+SWAP_POINTS = ('tick', 'episode_end')
+WARN_THROTTLE_S = 5.0  # at most one warning of a kind this often
+# name -> (default, description with unit, (low, high) or None, read-only)
+PARAMETERS = {
+    'contract': ('push', "interface contract: a name in config/contracts ('push') or a path to "
+                 'a .yaml file', None, True),
+    'robot_id': (0, "robot number: the 'robot' column of its transitions and its episode "
+                 'reports', (0, 1_000_000), True),
+    'trigger': ('observation', "'observation': act on each new observation, once every "
+                'observation topic delivered its message with that header stamp (lockstep); '
+                "'timer': act at control_rate_hz on the newest observation (a robot that runs "
+                'on its own)', None, True),
+    'control_rate_hz': (0.0, "Hz, timer trigger: tick rate; 0 = the contract's control_rate_hz",
+                        (0.0, 1000.0), True),
+    'swap_at': ('tick', "when received weights replace the active ones: 'tick' (before the "
+                "next action) or 'episode_end' (before an episode's first action); an "
+                'evaluation episode keeps one version throughout', None, True),
+    'eval_every_steps': (0, 'collected environment steps between evaluation blocks (the first '
+                         'block runs at the start: the BC level); collection stops exactly at '
+                         'each block; 0 = no evaluation', (0, 2**31 - 1), True),
+    'eval_episodes': (10, 'episodes per evaluation block (deterministic: the mode of the '
+                      'policy); 0 = no evaluation', (0, 100_000), True),
+    'max_env_steps': (0, 'collected environment steps after which collection stops, the final '
+                      'evaluation block runs and no more commands are sent; 0 = no limit',
+                      (0, 2**31 - 1), True),
+    'pace_to_learner': (False, 'send no command (a lockstep bridge then waits too) while the '
+                        'collected step count is >= accept_until / pace_robots of '
+                        '/csil/learner/status (0 until a status arrives); evaluation episodes '
+                        'are never paced; false on a real robot', None, True),
+    'pace_robots': (1, 'number of robots sharing the learner, for pace_to_learner',
+                    (1, 10_000), True),
+    'seed': (0, 'seed of the sampling of collection actions', (0, 2**31 - 1), True),
+    'torch_threads': (1, 'torch threads for inference', (1, 256), True),
+    'stale_observation_timeout_s': (0.5, 's, timer trigger: an observation older than this gets '
+                                    'no command (counted); any trigger: /diagnostics warns when '
+                                    'no observation arrived for this long', (0.001, 3600.0),
+                                    True),
+    'diagnostics_period_s': (1.0, 's, period of the /diagnostics status', (0.1, 60.0), True),
+}
+
+
+def message_class(msgtype: str):
+    """Return the rclpy class of 'pkg/msg/Type'."""
+    package, _, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{package}.msg'), name)
+
+
+def relative(topic: str) -> str:
+    """Return a contract topic ('/joint_states') as a name in the node's namespace."""
+    return topic.lstrip('/')
+
+
+def command_label(contract) -> str:
+    """
+    Return the layout label of the command: the commanded joints, separated by commas.
+
+    The action's own joints when the contract names them, else those of the first observation
+    feature that reads one joint per action value; '' (an unlabelled command) if none does.
+    """
+    if contract.action.joints:
+        return ','.join(contract.action.joints)
+    for feature in contract.observation:
+        if isinstance(feature, MessageFeature) and len(feature.joints) == contract.bounds.dim:
+            return ','.join(feature.joints)
+    return ''
+
+
+def _percentiles(samples):
+    if not samples:
+        return '', ''
+    p50, p99 = np.percentile(np.asarray(samples) * 1e3, [50, 99])
+    return f'{p50:.3f}', f'{p99:.3f}'
+
+
+class PolicyNode(Node):
+    """Acts on one robot's observations with the newest good weights (module docstring)."""
+
+    def __init__(self, **kwargs):
+        """Declare parameters, compile the contract, create subscriptions, publishers, timers."""
+        super().__init__('policy', **kwargs)
+        p = self.p = declare(self, PARAMETERS)
+        for name, choices in (('trigger', TRIGGERS), ('swap_at', SWAP_POINTS)):
+            if p[name] not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got {p[name]!r}")
+        torch.set_num_threads(p['torch_threads'])
+        contract = load_contract(config_file(p['contract'], 'contracts'))
+        self.compiled = compile_contract(contract)
+        self.bounds = contract.bounds
+        self.obs_dim, self.action_dim = self.compiled.size, contract.bounds.dim
+        self._check_contract(contract)
+        self.label = command_label(contract)
+        self.assembler = StampedObservations(self.compiled)
+        self.tracker = EpisodeTracker(
+            p['robot_id'], EvaluationSchedule(p['eval_every_steps'], p['eval_episodes'],
+                                              p['max_env_steps']),
+            first_observation_starts_episode=p['trigger'] == 'observation')
+        self.generator = torch.Generator().manual_seed(p['seed'])
+        self.policy, self.version = None, 0  # the active policy and its weights version
+        self._lock = threading.Lock()  # guards the next three, set on the parsing thread
+        self._candidate = None  # (policy, PolicyInfo) parsed, waiting for the safe point
+        self._architecture = None  # of the first accepted weights: later ones must match
+        self.weights_refused, self._refusal = 0, ''
+        self._received = queue.Queue()  # weights bytes to parse; None ends the parsing thread
+        self._parser = threading.Thread(target=self._parse_weights, name='weights',
+                                        daemon=True)
+        self._accept_until = 0.0  # from /csil/learner/status (pacing); 0 until one arrives
+        self._observation = None  # the newest observation vector
+        self._observed_at = None  # time.monotonic() when it was complete
+        self._waited = False  # the newest observation was held back (pacing) before its command
+        self.counts = Counter()  # commands, refused observations and events, missed ticks, ...
+        self._inference, self._latency = [], []  # seconds, since the last /diagnostics
+        self._report_at = (time.monotonic(), 0)  # time and command count of the last report
+        self._resyncs = 0
+
+        for topic, vectorizer in self.compiled.observation_topics.items():
+            self.create_subscription(message_class(vectorizer.msgtype), relative(topic),
+                                     functools.partial(self._on_observation, topic), QOS)
+        self._episodes_spec = contract.episodes
+        self.create_subscription(message_class(contract.episodes.msgtype),
+                                 relative(contract.episodes.topic), self._on_event, QOS)
+        self.create_subscription(UInt8MultiArray, WEIGHTS_TOPIC, self._on_weights, LATCHED_QOS)
+        if p['pace_to_learner']:
+            self.create_subscription(String, LEARNER_STATUS_TOPIC, self._on_status, STATUS_QOS)
+        # Parsed weights wake the control path, which may have an observation waiting.
+        self._weights_ready = self.create_guard_condition(self._act_on_observation)
+        self._command = self.create_publisher(Float64MultiArray,
+                                              relative(contract.action.topic), QOS)
+        self._transitions = self.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC,
+                                                  STREAM_QOS)
+        self._episodes = self.create_publisher(String, EPISODES_TOPIC, STATUS_QOS)
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                                  DIAGNOSTICS_QOS)
+        self.rate = p['control_rate_hz'] or contract.control_rate_hz
+        if p['trigger'] == 'timer':
+            self.create_timer(1.0 / self.rate, self._on_tick)
+        self.create_timer(p['diagnostics_period_s'], self._report)
+        self._parser.start()
+        self.get_logger().info(
+            f'contract {contract.name!r} ({self.obs_dim}-d observation from '
+            f'{", ".join(relative(t) for t in self.compiled.observation_topics)}; '
+            f'{self.action_dim}-d command on {relative(contract.action.topic)}), robot '
+            f'{p["robot_id"]}, {p["trigger"]} trigger'
+            + (f' at {self.rate:g} Hz' if p['trigger'] == 'timer' else '')
+            + '; waiting for weights')
+
+    def _check_contract(self, contract):
+        """Refuse contracts this node cannot serve, before anything is subscribed."""
+        if contract.episodes.mode != 'event':
+            raise ValueError(f'contract {contract.name}: the policy node follows episode events '
+                             f'(episodes.mode: event), not {contract.episodes.mode!r}')
+        if contract.action.msgtype != 'std_msgs/msg/Float64MultiArray':
+            raise ValueError(f'contract {contract.name}: the policy node commands '
+                             f'std_msgs/msg/Float64MultiArray, not {contract.action.msgtype}')
+        probe = np.arange(1.0, self.action_dim + 1.0)
+        if not np.array_equal(self.compiled.action(command_message(probe, '')), probe):
+            raise ValueError(f'contract {contract.name}: the action must be the command '
+                             f'values in order ({contract.action.fields})')
+        for topic, vectorizer in self.compiled.observation_topics.items():
+            if not hasattr(message_class(vectorizer.msgtype)(), 'header'):
+                raise ValueError(f'contract {contract.name}: {topic} ({vectorizer.msgtype}) has '
+                                 'no header stamp to match the topics of one step by')
+
+    def _warn(self, text):
+        self.get_logger().warning(text, throttle_duration_sec=WARN_THROTTLE_S)
+
+    def _on_observation(self, topic, msg):
+        result = self.assembler.add(topic, stamp_ns(msg.header.stamp), msg)
+        if result is None:
+            return
+        _, observation, reason = result
+        self._observation, self._observed_at = observation, time.monotonic()
+        self._waited = False
+        if observation is None:  # issue 7 adds safe behaviours here; for now: hold
+            self.counts['refused_observations'] += 1
+            self._warn(f'no command for an observation ({self.counts["refused_observations"]} '
+                       f'so far): {reason}')
+        self.tracker.observation(observation)
+        self._flush()
+        self._act_on_observation()
+
+    def _act_on_observation(self):
+        """Observation trigger: act now if a command is due (a timer acts at its tick)."""
+        if self.p['trigger'] == 'observation':
+            self._act()
+
+    def _on_tick(self):
+        decision = self.tracker.decision()
+        fresh = decision is not None and (time.monotonic() - self._observed_at
+                                          <= self.p['stale_observation_timeout_s'])
+        if not fresh:
+            if self.policy is not None:
+                self.counts['missed_ticks'] += 1  # no new usable observation since the last
+            return
+        self._act()
+
+    def _act(self):
+        """Compute and send the command for the newest observation, if it is due."""
+        decision = self.tracker.decision()
+        if decision is None or decision.mode == DONE:
+            return
+        if (self.p['pace_to_learner'] and decision.mode == COLLECT and decision.record
+                and self.tracker.collected >= self._accept_until / self.p['pace_robots']):
+            self._waited = True  # kept; the next learner status tries again
+            return
+        self._swap(decision)
+        if self.policy is None:
+            return
+        start = time.perf_counter()
+        with torch.no_grad():
+            distribution = self.policy(torch.from_numpy(self._observation)[None])
+            action = (distribution.mode() if decision.mode == EVALUATE
+                      else distribution.rsample(self.generator))[0].numpy()
+        computed = time.perf_counter()
+        self._command.publish(command_message(self.bounds.from_unit(action), self.label))
+        self._inference.append(computed - start)
+        if not self._waited:
+            self._latency.append(time.monotonic() - self._observed_at)
+        self.counts['commands'] += 1
+        self.tracker.acted(decision, action, self.version)
+        self._flush()
+
+    def _swap(self, decision):
+        """Make parsed weights active if this is a safe point for them."""
+        safe = (self.policy is None or not decision.record or decision.first
+                or (self.p['swap_at'] == 'tick' and decision.mode == COLLECT))
+        with self._lock:
+            candidate = self._candidate
+            if candidate is None or not safe:
+                return
+            self._candidate = None
+            self.policy, info = candidate
+            self.version = info.version
+        self.get_logger().info(f'weights version {info.version} (learner step {info.step}) '
+                               'active')
+
+    def _on_weights(self, msg):
+        """Hand received weights to the parsing thread (the control path never parses)."""
+        try:
+            self._received.put(bytes_from_message(msg))
+        except LayoutError as err:
+            self._refuse(err)
+
+    def _parse_weights(self):
+        """Check and build each received policy (own thread); keep the newest good one."""
+        while (data := self._received.get()) is not None:
+            try:
+                info = policy_info(data)
+                with self._lock:
+                    newest = max(self.version,
+                                 self._candidate[1].version if self._candidate else 0)
+                    architecture = self._architecture
+                if info.version <= newest:
+                    raise PolicyFormatError(f'version {info.version} is not newer than {newest}')
+                if (info.obs_dim, info.action_dim) != (self.obs_dim, self.action_dim):
+                    raise PolicyFormatError(
+                        f'a policy for {info.obs_dim}-d observations and {info.action_dim}-d '
+                        f'actions; the contract has {self.obs_dim} and {self.action_dim}')
+                policy, info = policy_from_bytes(data, architecture)
+            except PolicyFormatError as err:
+                self._refuse(err)
+                continue
+            with self._lock:
+                self._architecture = self._architecture or info.architecture()
+                self._candidate = (policy, info)
+            self._weights_ready.trigger()
+
+    def _refuse(self, err):
+        with self._lock:
+            self.weights_refused += 1
+            self._refusal = str(err)
+            count, version = self.weights_refused, self.version
+        self.get_logger().warning(f'refused weights ({count} so far), keeping version '
+                                  f'{version}: {err}')
+
+    def _on_status(self, msg):
+        try:
+            self._accept_until = float(json_from_message(msg)['accept_until'])
+        except (ValueError, KeyError, TypeError) as err:
+            self.counts['refused_status'] += 1
+            self._warn(f'unreadable learner status: {err}')
+            return
+        self._act_on_observation()
+
+    def _on_event(self, msg):
+        spec = self._episodes_spec
+        try:
+            text = getattr(msg, spec.field) if spec.field else msg
+            fields = json.loads(text)
+            kind = fields[spec.event_key]
+            number = int(fields['episode'])
+            if kind == spec.end_value:
+                steps = int(fields['steps'])
+                if steps < 1:
+                    raise ValueError(f'steps {steps}')
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            self.counts['refused_events'] += 1
+            self._warn(f'unreadable episode event ({err}): {str(msg)[:200]}')
+            return
+        if kind == spec.start_value:
+            self.tracker.start(number)
+        elif kind == spec.end_value:
+            self.tracker.end(number, steps, bool(fields.get(spec.terminal_key)), fields)
+        if self.tracker.counts['resyncs'] > self._resyncs:
+            self._resyncs = self.tracker.counts['resyncs']
+            self.get_logger().warning(f'episode bookkeeping resynchronised ({self._resyncs} so '
+                                      f'far): {self.tracker.problem}; recording resumes at an '
+                                      'episode start')
+        self._flush()
+        self._act_on_observation()  # an end event can make the newest one final: never paced
+
+    def _flush(self):
+        """Publish the transitions and episode reports the bookkeeping has ready."""
+        tracker = self.tracker
+        for row in tracker.rows:
+            self._transitions.publish(rows_message(row[None], self.obs_dim, self.action_dim))
+        for report in tracker.reports:
+            self._episodes.publish(json_message(report))
+            self.get_logger().debug(f'episode {report}')
+        tracker.rows.clear()
+        tracker.reports.clear()
+
+    def destroy_node(self):
+        """Stop the parsing thread, then destroy the node."""
+        self._received.put(None)
+        self._parser.join(timeout=10.0)
+        super().destroy_node()
+
+    def _report(self):
+        now, commands = time.monotonic(), self.counts['commands']
+        then, before = self._report_at
+        self._report_at = (now, commands)
+        rate = (commands - before) / max(now - then, 1e-9)
+        inference, latency = _percentiles(self._inference), _percentiles(self._latency)
+        self._inference, self._latency = [], []
+        with self._lock:
+            refused, refusal = self.weights_refused, self._refusal
+        tracker, assembler = self.tracker, self.assembler
+        silent = now - self._observed_at if self._observed_at is not None else None
+        decision = tracker.decision()
+        waiting = bool(decision and self._waited)
+        done = bool(decision and decision.mode == DONE)
+        values = {
+            'robot': self.p['robot_id'], 'trigger': self.p['trigger'],
+            'control_rate_hz': f'{rate:.1f}', 'commands': commands,
+            'inference_ms_p50': inference[0], 'inference_ms_p99': inference[1],
+            'observation_to_command_ms_p50': latency[0],
+            'observation_to_command_ms_p99': latency[1],
+            'weights_version': self.version, 'weights_refused': refused,
+            'last_weights_refusal': refusal,
+            'refused_observations': self.counts['refused_observations'],
+            'republished_messages': assembler.counts['republished'],
+            'stale_messages': assembler.counts['stale'],
+            'missed_ticks': self.counts['missed_ticks'],
+            'refused_events': self.counts['refused_events'],
+            'refused_status': self.counts['refused_status'],
+            'transitions': tracker.seq, 'collected_steps': tracker.collected,
+            'waiting_for_learner': waiting,
+            'accept_until': self._accept_until, 'anchored': tracker.anchored,
+            'resyncs': tracker.counts['resyncs'],
+            'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
+            'done': done}
+        trouble = []
+        if self.policy is None:
+            trouble.append('no weights yet')
+        if silent is None:
+            trouble.append('no observation yet')
+        elif silent > self.p['stale_observation_timeout_s'] and not (waiting or done):
+            trouble.append(f'no observation for {silent:.1f} s')
+        if not tracker.anchored:
+            trouble.append('not recording: waiting for an episode start')
+        level = DiagnosticStatus.WARN if trouble else DiagnosticStatus.OK
+        self._diagnostics.publish(diagnostics_message(
+            self.get_clock().now().nanoseconds, f'{self.get_name()}: robot {self.p["robot_id"]}',
+            level, '; '.join(trouble) or f'{rate:.1f} commands/s, weights v{self.version}',
+            values))
+
+
+def main(argv=None):
+    """Run the policy node until SIGINT or SIGTERM; return the exit status."""
+    args = ['policy'] + list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog='policy', description=__doc__.strip().splitlines()[0],
+        epilog=help_text(PARAMETERS, 'policy'),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
+    rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
+    try:
+        node = PolicyNode()
+    except (ValueError, OSError, ContractError, ParameterException) as err:
+        print(f'policy: error: {err}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    except KeyboardInterrupt:
+        rclpy.try_shutdown()
+        return 0
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

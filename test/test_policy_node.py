@@ -1,0 +1,304 @@
+"""
+The policy node as a real process over real DDS, driving a real lockstep bridge.
+
+Robot 0 (root namespace) runs from the start, paced to a learner status that this test plays;
+robot 1 (/robot_1) gets its policy node only late in the run, when weights are already latched.
+The test publishes the weights (fresh push-sized policies) and reads commands, transitions,
+episode reports and /diagnostics like the replay node and the experiment runner do.
+"""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import bridge_fixtures
+from bridge_fixtures import BridgeProcess
+from csil_ros.core.config import PolicyConfig
+from csil_ros.core.policies import build_policy
+from csil_ros.core.serialization import policy_to_bytes
+from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS,
+                                     LEARNER_STATUS_TOPIC, rows_from_message, split_rows,
+                                     STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, TRUNCATED,
+                                     WEIGHTS_TOPIC)
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from sim_bridge.tasks import make_task
+from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+DOMAIN_ID = 150 + os.getpid() % 40
+ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'OMP_NUM_THREADS': '1'}
+OBS_DIM, ACTION_DIM, STEPS = 16, 3, 100  # push: 100 steps per episode
+SEED = 4
+EVAL_EVERY = 200
+
+
+def weights(version, seed=None, nan=False):
+    """Return the bytes of a fresh push-sized policy with `version`."""
+    torch.manual_seed(version if seed is None else seed)
+    policy = build_policy(OBS_DIM, ACTION_DIM, PolicyConfig())
+    if nan:
+        with torch.no_grad():
+            policy.loc_weights[0, 0] = float('nan')
+    return policy_to_bytes(policy, version, step=10 * version)
+
+
+class NodeProcess:
+    """`python -m <module> --ros-args ...` on this module's domain, output to a temporary file."""
+
+    def __init__(self, module, *arguments):
+        """Start the process."""
+        self.log = tempfile.TemporaryFile(mode='w+')
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', module, '--ros-args', *arguments], cwd=REPO,
+            env={**os.environ, **ROS_ENV}, stdout=self.log, stderr=subprocess.STDOUT)
+
+    output = BridgeProcess.output
+
+
+def policy_process(*parameters, namespace=''):
+    """Start a policy node with -p `parameters`, in `namespace`."""
+    arguments = [item for parameter in parameters for item in ('-p', parameter)]
+    if namespace:
+        arguments += ['-r', f'__ns:={namespace}']
+    return NodeProcess('csil_ros.nodes.policy_node', *arguments)
+
+
+class Client:
+    """This test's rclpy node: publishes weights and learner status, records the rest."""
+
+    def __init__(self):
+        """Create the node in its own context on the test domain."""
+        os.environ.update(ROS_ENV)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
+        node = self.node = rclpy.create_node('policy_test_client', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(node)
+        self.commands = {'': [], '/robot_1': [], '/robot_2': []}
+        self.episodes = {'': [], '/robot_1': [], '/robot_2': []}
+        self.rows = []  # transition rows of both robots, in arrival order
+        self.diagnostics = {}  # status name -> (arrival time, {key: value})
+        for namespace in self.commands:
+            node.create_subscription(
+                Float64MultiArray, f'{namespace}/command',
+                lambda msg, ns=namespace: self.commands[ns].append(np.array(msg.data)), 100)
+            node.create_subscription(
+                String, f'{namespace}/policy/episodes',
+                lambda msg, ns=namespace: self.episodes[ns].append(json.loads(msg.data)),
+                STATUS_QOS)
+        node.create_subscription(
+            Float64MultiArray, TRANSITIONS_TOPIC,
+            lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
+            STREAM_QOS)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
+        self.weights = node.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
+        self.status = node.create_publisher(String, LEARNER_STATUS_TOPIC, STATUS_QOS)
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            self.diagnostics[status.name] = (time.monotonic(),
+                                             {kv.key: kv.value for kv in status.values})
+
+    def spin_until(self, predicate, timeout=10.0):
+        """Process callbacks until ``predicate()`` holds; return False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def spin_for(self, seconds):
+        """Process callbacks for ``seconds``."""
+        self.spin_until(lambda: False, timeout=seconds)
+
+    def policy_status(self, robot, predicate=lambda values: True, timeout=10.0):
+        """Wait for a /diagnostics of robot's policy node, from now on, that fits `predicate`."""
+        name = f'policy: robot {robot}'
+        self.diagnostics.pop(name, None)
+        assert self.spin_until(lambda: name in self.diagnostics and predicate(
+            self.diagnostics[name][1]), timeout), f'no fitting /diagnostics from {name}'
+        return self.diagnostics[name][1]
+
+    def publish_status(self, accept_until):
+        """Publish a learner status that lets paced policy nodes collect up to accept_until."""
+        self.status.publish(String(data=json.dumps({'phase': 'online',
+                                                    'accept_until': accept_until})))
+
+    def robot_rows(self, robot):
+        """Return the transition rows of `robot` as (columns, obs, action, next_obs)."""
+        rows = [r for r in self.rows if r[0] == robot]
+        return split_rows(np.stack(rows) if rows else np.zeros((0, 41)), OBS_DIM, ACTION_DIM)
+
+    def close(self):
+        """Destroy the node and shut its context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture(scope='module')
+def run():
+    """Start both bridges and robot 0's policy node; stop all with SIGINT, check clean exits."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID', str(DOMAIN_ID))
+        processes = {'bridge_0': BridgeProcess('mode:=lockstep', f'seed:={SEED}')}
+    processes['bridge_1'] = NodeProcess(
+        'sim_bridge.node', '-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9')
+    processes['bridge_2'] = NodeProcess(
+        'sim_bridge.node', '-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=100.0')
+    processes['policy_2'] = policy_process(
+        'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=200.0', namespace='/robot_2')
+    processes['policy_0'] = policy_process(
+        'robot_id:=0', f'eval_every_steps:={EVAL_EVERY}', 'eval_episodes:=1',
+        'pace_to_learner:=true', 'seed:=1', 'diagnostics_period_s:=0.2')
+    client = Client()
+    state = {'client': client, 'processes': processes}
+    try:
+        yield state
+    finally:
+        client.close()
+        for process in processes.values():  # all at once: each takes a moment to exit
+            if process.process.poll() is None:
+                process.process.send_signal(signal.SIGINT)
+        for name, process in processes.items():
+            try:
+                code = process.process.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                process.process.kill()
+                process.process.wait(timeout=10.0)
+                code = None
+            output = process.output()
+            assert code == 0, f'{name} exited with {code} after SIGINT:\n{output}'
+            assert 'Traceback' not in output, output
+
+
+def test_no_command_before_weights(run):
+    client = run['client']
+    values = client.policy_status(0, timeout=30.0)
+    assert values['weights_version'] == '0'
+    client.spin_for(1.0)
+    assert client.commands[''] == [] and client.rows == []
+
+
+def test_episodes_transitions_evaluation_and_pacing(run):
+    client = run['client']
+    client.weights.publish(bytes_message(weights(1)))
+    # The first block (one episode) is evaluated, never paced; collection then waits for a
+    # learner status (accept_until counts as 0 until one arrives).
+    assert client.spin_until(lambda: client.episodes[''], timeout=20.0), 'no episode report'
+    client.spin_for(0.5)
+    first = client.episodes[''][0]
+    assert first['evaluation'] is True and first['env_steps'] == 0 and first['steps'] == STEPS
+    assert first['policy_version'] == 1 and first['robot'] == 0
+    columns, _, _, _ = client.robot_rows(0)
+    assert len(columns['seq']) == STEPS  # paced: nothing collected yet
+    client.publish_status(150)
+    values = client.policy_status(0, lambda v: v['waiting_for_learner'] == 'True', 20.0)
+    assert 150 <= int(values['collected_steps']) <= 151  # 151: the final step of an episode
+    client.publish_status(10**9)
+    assert client.spin_until(lambda: sum(e['evaluation'] for e in client.episodes['']) >= 2,
+                             timeout=30.0), 'no second evaluation block'
+    columns, obs, action, following = client.robot_rows(0)
+    assert columns['seq'].tolist() == list(range(len(columns['seq'])))
+    episode, step = columns['episode'], columns['step']
+    same = episode[1:] == episode[:-1]
+    np.testing.assert_array_equal(following[:-1][same], obs[1:][same])
+    assert np.all(step[1:][same] == step[:-1][same] + 1)
+    assert np.all(np.abs(action) <= 1.0)
+    flags = columns['flags'].astype(int)
+    evaluation = (flags & EVALUATION) > 0
+    assert evaluation[episode == 0].all() and not evaluation[episode == 1].any()
+    assert ((flags & TRUNCATED) > 0).tolist() == (step == STEPS - 1).tolist()
+    env = make_task('push')
+    np.testing.assert_allclose(obs[0], env.reset(seed=SEED)[0], rtol=0, atol=1e-6)
+    reports = client.episodes['']
+    blocks = [r['env_steps'] for r in reports if r['evaluation']]
+    assert blocks[:2] == [0, EVAL_EVERY]
+    assert (~evaluation).sum() >= EVAL_EVERY
+
+
+def test_new_weights_take_over(run):
+    client = run['client']
+    seen = len(client.rows)
+    client.weights.publish(bytes_message(weights(2)))
+    assert client.spin_until(lambda: any(r[0] == 0 and r[4] == 2 for r in client.rows[seen:]),
+                             timeout=10.0)
+    versions = client.robot_rows(0)[0]['policy_version']
+    assert np.all(np.diff(versions) >= 0) and set(versions) == {1.0, 2.0}
+
+
+def test_bad_weights_are_refused_and_the_node_keeps_acting(run):
+    client = run['client']
+    bad = [weights(4)[:-1000], weights(5, nan=True), weights(1, seed=7)]
+    for count, data in enumerate(bad, 1):
+        client.weights.publish(bytes_message(data))
+        client.policy_status(0, lambda v, n=count: v['weights_refused'] == str(n))
+    values = client.policy_status(0)
+    assert values['weights_version'] == '2'
+    assert 'not newer' in values['last_weights_refusal']
+    seen = len(client.rows)
+    assert client.spin_until(lambda: sum(r[0] == 0 for r in client.rows[seen:]) > 50,
+                             timeout=10.0)
+    assert {r[4] for r in client.rows[seen:] if r[0] == 0} == {2.0}
+    log = run['processes']['policy_0'].output()
+    assert 'unreadable' in log or 'truncated' in log
+    assert 'NaN or inf' in log
+
+
+def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
+    client = run['client']
+    client.weights.publish(bytes_message(weights(3)))
+    client.policy_status(0, lambda v: v['weights_version'] == '3')
+    run['processes']['policy_1'] = policy_process('robot_id:=1', 'swap_at:=episode_end',
+                                                  namespace='/robot_1')
+    assert client.spin_until(lambda: client.commands['/robot_1'], timeout=30.0)
+    assert client.spin_until(lambda: client.episodes['/robot_1'], timeout=10.0)
+    report = client.episodes['/robot_1'][0]
+    assert report['robot'] == 1 and report['policy_version'] == 3
+    # Rows and reports travel on different topics: the report may come first.
+    assert client.spin_until(lambda: len(client.robot_rows(1)[0]['seq']) >= STEPS)
+    columns = client.robot_rows(1)[0]
+    assert columns['seq'][:STEPS].tolist() == list(range(STEPS))
+    assert set(columns['policy_version']) == {3.0}
+
+
+def test_episode_end_swaps_keep_one_version_per_episode(run):
+    client = run['client']
+    client.weights.publish(bytes_message(weights(6)))
+    assert client.spin_until(lambda: 6.0 in client.robot_rows(1)[0]['policy_version'],
+                             timeout=10.0)
+    seen = len(client.robot_rows(1)[0]['seq'])
+    assert client.spin_until(lambda: len(client.robot_rows(1)[0]['seq']) > seen + 2 * STEPS,
+                             timeout=10.0)
+    columns = client.robot_rows(1)[0]
+    for episode in set(columns['episode']):
+        assert len(set(columns['policy_version'][columns['episode'] == episode])) == 1
+
+
+def test_a_timer_driven_node_on_a_realtime_robot(run):
+    # Robot 2: a realtime bridge at 100 Hz, its policy node ticking at 200 Hz on the newest
+    # observation; it joined a running robot, so it records from the first episode start on.
+    client = run['client']
+    assert client.commands['/robot_2'], 'the timer-driven node sent no command'
+    assert client.spin_until(lambda: client.episodes['/robot_2'], timeout=20.0)
+    assert client.spin_until(lambda: len(client.robot_rows(2)[0]['seq']) >= STEPS // 2)
+    columns, obs, _, following = client.robot_rows(2)
+    assert columns['seq'].tolist() == list(range(len(columns['seq'])))
+    same = columns['episode'][1:] == columns['episode'][:-1]
+    np.testing.assert_array_equal(following[:-1][same], obs[1:][same])
+    assert np.all(np.diff(columns['step'])[same] >= 1)  # ticks may skip an observation
+    values = client.policy_status(2)
+    assert values['trigger'] == 'timer' and int(values['missed_ticks']) > 0
+    assert float(values['control_rate_hz']) > 20.0
