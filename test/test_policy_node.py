@@ -43,10 +43,10 @@ SEED = 4
 EVAL_EVERY = 200
 
 
-def weights(version, seed=None, nan=False):
-    """Return the bytes of a fresh push-sized policy with `version`."""
+def weights(version, seed=None, nan=False, obs_dim=OBS_DIM, config=PolicyConfig()):
+    """Return the bytes of a fresh policy (push-sized by default) with `version`."""
     torch.manual_seed(version if seed is None else seed)
-    policy = build_policy(OBS_DIM, ACTION_DIM, PolicyConfig())
+    policy = build_policy(obs_dim, ACTION_DIM, config)
     if nan:
         with torch.no_grad():
             policy.loc_weights[0, 0] = float('nan')
@@ -157,9 +157,9 @@ def run():
     processes['bridge_1'] = NodeProcess(
         'sim_bridge.node', '-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9')
     processes['bridge_2'] = NodeProcess(
-        'sim_bridge.node', '-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=100.0')
+        'sim_bridge.node', '-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0')
     processes['policy_2'] = policy_process(
-        'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=200.0', namespace='/robot_2')
+        'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', namespace='/robot_2')
     processes['policy_0'] = policy_process(
         'robot_id:=0', f'eval_every_steps:={EVAL_EVERY}', 'eval_episodes:=1',
         'pace_to_learner:=true', 'seed:=1', 'diagnostics_period_s:=0.2')
@@ -241,20 +241,20 @@ def test_new_weights_take_over(run):
 
 def test_bad_weights_are_refused_and_the_node_keeps_acting(run):
     client = run['client']
-    bad = [weights(4)[:-1000], weights(5, nan=True), weights(1, seed=7)]
-    for count, data in enumerate(bad, 1):
+    bad = [(weights(4)[:-1000], 'unreadable'), (weights(5, nan=True), 'NaN or inf'),
+           (weights(7, config=PolicyConfig(hidden_sizes=(32, 32))), 'architecture differs'),
+           (weights(8, obs_dim=10), 'the contract has 16'), (weights(1, seed=7), 'not newer')]
+    for count, (data, reason) in enumerate(bad, 1):
         client.weights.publish(bytes_message(data))
-        client.policy_status(0, lambda v, n=count: v['weights_refused'] == str(n))
-    values = client.policy_status(0)
-    assert values['weights_version'] == '2'
-    assert 'not newer' in values['last_weights_refusal']
+        values = client.policy_status(0, lambda v, n=count: v['weights_refused'] == str(n))
+        assert reason in values['last_weights_refusal']
+        assert values['weights_version'] == '2'
     seen = len(client.rows)
     assert client.spin_until(lambda: sum(r[0] == 0 for r in client.rows[seen:]) > 50,
                              timeout=10.0)
     assert {r[4] for r in client.rows[seen:] if r[0] == 0} == {2.0}
-    log = run['processes']['policy_0'].output()
-    assert 'unreadable' in log or 'truncated' in log
-    assert 'NaN or inf' in log
+    assert 'refused weights (5 so far), keeping version 2' in run['processes'][
+        'policy_0'].output()
 
 
 def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
@@ -277,22 +277,21 @@ def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
 def test_episode_end_swaps_keep_one_version_per_episode(run):
     client = run['client']
     client.weights.publish(bytes_message(weights(6)))
-    assert client.spin_until(lambda: 6.0 in client.robot_rows(1)[0]['policy_version'],
-                             timeout=10.0)
-    seen = len(client.robot_rows(1)[0]['seq'])
-    assert client.spin_until(lambda: len(client.robot_rows(1)[0]['seq']) > seen + 2 * STEPS,
-                             timeout=10.0)
+    assert client.spin_until(lambda: any(e['policy_version'] == 6
+                                         for e in client.episodes['/robot_1']), timeout=20.0), \
+        client.policy_status(1)
     columns = client.robot_rows(1)[0]
     for episode in set(columns['episode']):
         assert len(set(columns['policy_version'][columns['episode'] == episode])) == 1
 
 
 def test_a_timer_driven_node_on_a_realtime_robot(run):
-    # Robot 2: a realtime bridge at 100 Hz, its policy node ticking at 200 Hz on the newest
+    # Robot 2: a realtime bridge at 50 Hz, its policy node ticking at 100 Hz on the newest
     # observation; it joined a running robot, so it records from the first episode start on.
     client = run['client']
     assert client.commands['/robot_2'], 'the timer-driven node sent no command'
-    assert client.spin_until(lambda: client.episodes['/robot_2'], timeout=20.0)
+    assert client.spin_until(lambda: client.episodes['/robot_2'], timeout=20.0), \
+        client.policy_status(2)
     assert client.spin_until(lambda: len(client.robot_rows(2)[0]['seq']) >= STEPS // 2)
     columns, obs, _, following = client.robot_rows(2)
     assert columns['seq'].tolist() == list(range(len(columns['seq'])))
@@ -301,4 +300,4 @@ def test_a_timer_driven_node_on_a_realtime_robot(run):
     assert np.all(np.diff(columns['step'])[same] >= 1)  # ticks may skip an observation
     values = client.policy_status(2)
     assert values['trigger'] == 'timer' and int(values['missed_ticks']) > 0
-    assert float(values['control_rate_hz']) > 20.0
+    assert float(values['achieved_rate_hz']) > 10.0

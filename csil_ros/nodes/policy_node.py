@@ -90,7 +90,8 @@ PARAMETERS = {
                         'are never paced; false on a real robot', None, True),
     'pace_robots': (1, 'number of robots sharing the learner, for pace_to_learner',
                     (1, 10_000), True),
-    'seed': (0, 'seed of the sampling of collection actions', (0, 2**31 - 1), True),
+    'seed': (0, 'seed of the sampling of collection actions, mixed with robot_id so that '
+             'robots draw different noise', (0, 2**31 - 1), True),
     'torch_threads': (1, 'torch threads for inference', (1, 256), True),
     'stale_observation_timeout_s': (0.5, 's, timer trigger: an observation older than this gets '
                                     'no command (counted); any trigger: /diagnostics warns when '
@@ -155,7 +156,9 @@ class PolicyNode(Node):
             p['robot_id'], EvaluationSchedule(p['eval_every_steps'], p['eval_episodes'],
                                               p['max_env_steps']),
             first_observation_starts_episode=p['trigger'] == 'observation')
-        self.generator = torch.Generator().manual_seed(p['seed'])
+        # Robots of one experiment share `seed`: each draws its own noise.
+        self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(
+            [p['seed'], p['robot_id']]).generate_state(1)[0]))
         self.policy, self.version = None, 0  # the active policy and its weights version
         self._lock = threading.Lock()  # guards the next three, set on the parsing thread
         self._candidate = None  # (policy, PolicyInfo) parsed, waiting for the safe point
@@ -402,7 +405,7 @@ class PolicyNode(Node):
         done = bool(decision and decision.mode == DONE)
         values = {
             'robot': self.p['robot_id'], 'trigger': self.p['trigger'],
-            'control_rate_hz': f'{rate:.1f}', 'commands': commands,
+            'achieved_rate_hz': f'{rate:.1f}', 'commands': commands,
             'inference_ms_p50': inference[0], 'inference_ms_p99': inference[1],
             'observation_to_command_ms_p50': latency[0],
             'observation_to_command_ms_p99': latency[1],
