@@ -90,8 +90,7 @@ PARAMETERS = {
                         'are never paced; false on a real robot', None, True),
     'pace_robots': (1, 'number of robots sharing the learner, for pace_to_learner',
                     (1, 10_000), True),
-    'seed': (0, 'seed of the sampling of collection actions, mixed with robot_id so that '
-             'robots draw different noise', (0, 2**31 - 1), True),
+    'seed': (0, 'seed of the sampling of collection actions', (0, 2**31 - 1), True),
     'torch_threads': (1, 'torch threads for inference', (1, 256), True),
     'stale_observation_timeout_s': (0.5, 's, timer trigger: an observation older than this gets '
                                     'no command (counted); any trigger: /diagnostics warns when '
