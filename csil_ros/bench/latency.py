@@ -197,3 +197,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result))
     return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
