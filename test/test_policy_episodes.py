@@ -109,17 +109,17 @@ def test_transitions_chain_observations_in_every_arrival_order(end_first, start_
 def test_a_transition_goes_out_once_its_next_observation_is_known_not_final():
     bridge = Bridge(tracker())
     bridge.tracker.start(0)
+    for _ in range(3):
+        bridge.observe()
+        bridge.answer()
+    assert bridge.tracker.rows == []  # observation 1 might be the final one: its end late
     bridge.observe()
+    assert len(bridge.tracker.rows) == 1  # observations 2 and 3 exist: 1 was not final
     bridge.answer()
-    bridge.observe()
-    assert bridge.tracker.rows == []  # observation 1 might be the final one
-    bridge.answer()
-    bridge.observe()
-    assert len(bridge.tracker.rows) == 1  # observation 2 exists: 1 was not final
-    bridge.tracker.end(0, 2, False, {})
+    bridge.tracker.end(0, 3, False, {})
     columns, obs, _, following = bridge.take()
-    assert columns['flags'].tolist() == [0, TRUNCATED]
-    assert following[:, 0].tolist() == [1, 2]
+    assert columns['flags'].tolist() == [0, 0, TRUNCATED]
+    assert following[:, 0].tolist() == [1, 2, 3]
 
 
 @pytest.mark.parametrize('end_first', [False, True])
@@ -281,10 +281,40 @@ def test_contradicting_events_resync_and_record_nothing_until_anchored():
     assert columns['seq'].tolist() == list(range(rows + 2))
 
 
-def test_more_observations_than_the_end_event_counts_resync():
+@pytest.mark.parametrize('trailing', [1, 2])
+def test_an_end_event_after_the_next_episodes_first_observations_is_placed(trailing):
+    # Episode 0 (3 steps) ends; its end and the next start event arrive only after `trailing`
+    # observations of episode 1 were answered.
     bridge = Bridge(tracker())
     bridge.tracker.start(0)
-    for _ in range(4):
+    for _ in range(4 + trailing):
+        bridge.observe()
+        bridge.answer()
+    bridge.tracker.end(0, 3, True, {'success': False, 'return': 0.0})
+    bridge.tracker.start(1)
+    for step in range(trailing, 4):
+        if step:
+            bridge.observe()
+        if step == 3:
+            bridge.tracker.end(1, 3, False, {'success': True, 'return': 1.0})
+        bridge.answer()
+    columns, obs, _, following = bridge.take()
+    assert columns['episode'].tolist() == [0, 0, 0, 1, 1, 1]
+    assert obs[:, 0].tolist() == [0, 1, 2, 4, 5, 6]
+    assert following[:, 0].tolist() == [1, 2, 3, 5, 6, 7]
+    # Up to LAG - 1 trailing observations the terminal flag is still set; later it is lost.
+    assert columns['flags'].tolist() == [0, 0, TERMINAL if trailing == 1 else 0,
+                                         0, 0, TRUNCATED]
+    assert bridge.tracker.counts['late_end_events'] == 1
+    assert bridge.tracker.counts['late_end_mislabelled'] == (trailing > 1)
+    assert [r['episode'] for r in bridge.tracker.reports] == [0, 1]
+    assert bridge.tracker.counts['resyncs'] == 0
+
+
+def test_an_end_event_later_than_the_late_limit_resyncs():
+    bridge = Bridge(tracker())
+    bridge.tracker.start(0)
+    for _ in range(10):
         bridge.observe()
         bridge.answer()
     bridge.tracker.end(0, 2, False, {})

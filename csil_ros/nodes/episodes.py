@@ -6,18 +6,19 @@ observation topic per control step, all stamped alike, and ``StampedObservations
 into observations. ``EpisodeTracker`` segments the stream of observations into episodes by
 counting: an episode that the end event says took N steps has N + 1 observations, the last one
 its final observation. DDS orders each topic but not the topics among themselves, so the end
-event may arrive before or after the final observation; counting gives the same transitions in
-both orders. The bridge publishes them back to back, and the tracker assumes that messages are
-never reordered by more than that (no event overtakes an observation published after the next
-command was answered); what contradicts this is counted as a resync and nothing is recorded
-until the tracker is anchored at an episode start again (``start``).
+event may arrive before or after the final observation, or even after the first observations
+of the next episode (up to LATE_LIMIT): counting places them all the same. What contradicts the
+count is counted as a resync, and nothing is recorded until the tracker is anchored at an
+episode start again (``start``).
 
 A transition is (the observation an action was computed from, that action, the observation the
 next action was computed from, or the episode's final observation). Its flags are known once
-the next observation is known not to be the final one, so it goes out one observation late. An
-action computed from the final observation (it only makes a lockstep bridge reset) is never
-recorded. Evaluation episodes (``EvaluationSchedule``) act with the mode of the policy, carry the
-EVALUATION flag and do not count as collected steps.
+the next observation is known not to be the final one: when the end event has come, or when
+LAG newer observations have (so an end event that trails the next episode's first observation
+still flags it; one later than that leaves it unflagged, counted). An action computed from the
+final observation (it only makes a lockstep bridge reset) is never recorded. Evaluation
+episodes (``EvaluationSchedule``) act with the mode of the policy, carry the EVALUATION flag
+and do not count as collected steps.
 """
 
 from collections import Counter
@@ -29,6 +30,8 @@ from csil_ros.nodes.messages import EVALUATION, TERMINAL, transition_row, TRUNCA
 import numpy as np
 
 EVALUATE, COLLECT, DONE = 'evaluation', 'collection', 'done'
+LAG = 2  # newer observations that show an observation was not the final one of its episode
+LATE_LIMIT = 4  # observations of the next episode an end event may trail and still be placed
 
 
 class StampedObservations:
@@ -153,6 +156,7 @@ class _Entry:
     observation: np.ndarray  # float32; None when no command may be computed from it
     action: np.ndarray = None  # in [-1, 1], once one was computed from this observation
     version: int = 0  # weights version of that action
+    mode: str = None  # the decision's mode for that action
     passed: bool = False  # superseded or refused without an action: never an action source
 
 
@@ -247,6 +251,7 @@ class EpisodeTracker:
         """Record the action computed (and sent) from the newest observation."""
         entry = self.latest
         entry.action, entry.version = np.asarray(action, dtype=np.float32), int(version)
+        entry.mode = decision.mode
         episode = self.episode
         if not self.anchored or episode is None:
             return
@@ -289,13 +294,43 @@ class EpisodeTracker:
             self._resync(f'a second end event for episode {episode.number}')
         elif episode.number is not None and episode.number != number:
             self._resync(f'end of episode {number} during episode {episode.number}')
-        elif episode.count > steps + 1:
+        elif episode.count > steps + 1 + LATE_LIMIT:
             self._resync(f'end of episode {number} after {steps} steps, but '
                          f'{episode.count} observations arrived')
         else:
+            late = [episode.entries.pop(s) for s in range(steps + 1, episode.count)]
+            if late:
+                self._trail(episode, steps)
             episode.steps, episode.end = steps, dict(fields, terminated=bool(terminated))
             self._name(episode, number)
             self._advance(episode)
+            if late:
+                self._reopen(number + 1, late)
+
+    def _trail(self, episode, steps):
+        """Cut an episode whose end event came after observations of the next one."""
+        self.counts['late_end_events'] += 1
+        episode.count = steps + 1
+        if episode.pending is not None and episode.pending >= steps:
+            # The last transition already went out as not final: its flags are lost.
+            self.counts['late_end_mislabelled'] += 1
+            episode.pending = None
+
+    def _reopen(self, number, entries):
+        """Open episode `number` with observations first counted in the previous one."""
+        self.episode = episode = _Episode(number, entries=dict(enumerate(entries)),
+                                          count=len(entries))
+        first = entries[0]
+        if first.action is None and not first.passed:
+            return  # its first action is still to come
+        mode = self.schedule.mode(self.collected)
+        if first.action is None or first.mode != mode:
+            self._unrecord(episode)  # acted on as part of the previous episode's mode
+            return
+        episode.mode, episode.pending = mode, 0
+        episode.version = max(e.version for e in entries if e.action is not None)
+        self.schedule.begin(mode, self.collected)
+        self._advance(episode)
 
     def _name(self, episode, number):
         """Give `episode` its number and publish the transitions that waited for it."""
@@ -353,12 +388,10 @@ class EpisodeTracker:
                     break
                 if not entry.passed:
                     return None  # the newest observation: an action may still come
-            if episode.steps is None and j == episode.count - 1:
+            if episode.steps is None and episode.count - 1 - j < LAG:
                 return None  # j may still turn out to be the final observation
             self._transition(episode, i, j, 0)
             episode.pending = j
-            for step in [s for s in episode.entries if s < j]:
-                del episode.entries[step]
         return self._close_if_final(episode)
 
     def _transition(self, episode, i, j, flags):
@@ -387,9 +420,11 @@ class EpisodeTracker:
 
     def _close_if_final(self, episode):
         if episode.steps is None or episode.count < episode.steps + 1:
-            if len(episode.entries) > 1 and episode.pending is None:
-                newest = episode.count - 1
-                episode.entries = {newest: episode.entries[newest]}
+            # Kept: from the pending action on, and the last few (a late end event).
+            keep = min(episode.count - 1 if episode.pending is None else episode.pending,
+                       episode.count - 1 - LATE_LIMIT)
+            for step in [s for s in episode.entries if s < keep]:
+                del episode.entries[step]
             return None
         self.episode, self.ended_mode = None, episode.mode
         self.next_number = episode.number + 1

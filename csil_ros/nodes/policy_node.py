@@ -175,12 +175,15 @@ class PolicyNode(Node):
         self._report_at = (time.monotonic(), 0)  # time and command count of the last report
         self._resyncs = 0
 
-        for topic, vectorizer in self.compiled.observation_topics.items():
-            self.create_subscription(message_class(vectorizer.msgtype), relative(topic),
-                                     functools.partial(self._on_observation, topic), QOS)
+        # Events first: of the messages ready at one wait, the executor takes them in the
+        # order the subscriptions were made, and an end event is due before the next
+        # episode's first observation.
         self._episodes_spec = contract.episodes
         self.create_subscription(message_class(contract.episodes.msgtype),
                                  relative(contract.episodes.topic), self._on_event, QOS)
+        for topic, vectorizer in self.compiled.observation_topics.items():
+            self.create_subscription(message_class(vectorizer.msgtype), relative(topic),
+                                     functools.partial(self._on_observation, topic), QOS)
         self.create_subscription(UInt8MultiArray, WEIGHTS_TOPIC, self._on_weights, LATCHED_QOS)
         if p['pace_to_learner']:
             self.create_subscription(String, LEARNER_STATUS_TOPIC, self._on_status, STATUS_QOS)
@@ -238,8 +241,8 @@ class PolicyNode(Node):
             self._warn(f'no command for an observation ({self.counts["refused_observations"]} '
                        f'so far): {reason}')
         self.tracker.observation(observation)
+        self._act_on_observation()  # before the transitions go out: they are not urgent
         self._flush()
-        self._act_on_observation()
 
     def _act_on_observation(self):
         """Observation trigger: act now if a command is due (a timer acts at its tick)."""
@@ -420,6 +423,8 @@ class PolicyNode(Node):
             'waiting_for_learner': waiting,
             'accept_until': self._accept_until, 'anchored': tracker.anchored,
             'resyncs': tracker.counts['resyncs'],
+            'late_end_events': tracker.counts['late_end_events'],
+            'late_end_mislabelled': tracker.counts['late_end_mislabelled'],
             'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
             'done': done}
         trouble = []
