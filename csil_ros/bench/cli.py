@@ -18,6 +18,8 @@ BENCHMARKS = {
                'task expert vs random policy (success, return); bridge lockstep steps/s vs raw'),
     'latency': ('csil_ros.bench.latency',
                 'policy node observation-to-command latency at 100 and 500 Hz under weight swaps'),
+    'pipeline': ('csil_ros.bench.pipeline',
+                 'online env steps/s of the ROS experiment (lockstep) vs the reference loop'),
 }
 
 
