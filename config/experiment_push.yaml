@@ -143,8 +143,9 @@ learner:
     # Default: auto. Read-only.
     variance_precision: auto
     policy:
-      # 'hetstat' (stationary features, CSIL) or 'mlp'; forced to 'mlp' by method csil_mlp; must
-      # match pretrained_policy. Default: hetstat. Read-only.
+      # 'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline flow) or
+      # 'flow_mlp'; forced to 'mlp' by method csil_mlp; must match pretrained_policy. Default:
+      # hetstat. Read-only.
       kind: hetstat
       # widths of the policy torso layers, units (ELU after each). Default: [256, 256]. Read-only.
       hidden_sizes: [256, 256]
@@ -167,6 +168,11 @@ learner:
       # highest log-std of the MLP policy, log pre-tanh action units. Range -20.0 .. 5.0. Default:
       # 0.0. Read-only.
       mlp_log_std_max: 0.0
+      # rational-quadratic spline layers of the flow policies, layers. Range 1 .. 64. Default: 5.
+      # Read-only.
+      flow_layers: 5
+      # bins of each spline of the flow policies, bins. Range 2 .. 1024. Default: 8. Read-only.
+      flow_bins: 8
     critic:
       # width of both critic hidden layers, units. Range 1 .. 65536. Default: 256. Read-only.
       hidden_size: 256

@@ -12,7 +12,7 @@ import math
 MIN_VAR = 1e-5
 MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
 
-POLICY_KINDS = ('hetstat', 'mlp')
+POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp')
 STATIONARY_ACTIVATIONS = ('triangle', 'sin_cos', 'periodic_relu')
 METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
 
@@ -21,7 +21,9 @@ METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
 class PolicyConfig:
     """Architecture of a tanh-Gaussian policy (everything needed to rebuild it from weights)."""
 
-    kind: str = 'hetstat'  # 'hetstat' (stationary, CSIL) or 'mlp' (SAC's heteroscedastic MLP)
+    # 'hetstat' (stationary, CSIL), 'mlp' (SAC's heteroscedastic MLP), 'flow' (HetStat latent
+    # and stationary spline flows, seed B.1) or 'flow_mlp' (MLP latent and MLP-fed splines)
+    kind: str = 'hetstat'
     hidden_sizes: tuple = (256, 256)  # torso widths, ELU after each (sil/networks.py)
     bottleneck: int = 12  # HetStat torso output, ELU-activated too
     num_features: int = 256  # HetStat stationary features (two phases of num_features / 2)
@@ -30,6 +32,8 @@ class PolicyConfig:
     prior_variance: float = 0.75  # pre-tanh variance ceiling, ~ uniform prior after tanh
     mlp_log_std_min: float = -5.0  # MLP policy log-std range (Acme's ClampedScaleNormalTanh)
     mlp_log_std_max: float = 0.0
+    flow_layers: int = 5  # rational-quadratic spline layers on [-1, 1] after the tanh (seed B.1)
+    flow_bins: int = 8  # spline bins per layer (the seed does not say; zuko's default)
 
     def __post_init__(self):
         """Validate the fields."""
@@ -47,6 +51,9 @@ class PolicyConfig:
             raise ValueError(f'prior_variance must be > 0, got {self.prior_variance}')
         if self.mlp_log_std_min >= self.mlp_log_std_max:
             raise ValueError('mlp_log_std_min must be < mlp_log_std_max')
+        if self.flow_layers < 1 or self.flow_bins < 2:
+            raise ValueError(f'flow_layers must be >= 1 and flow_bins >= 2, got '
+                             f'{self.flow_layers}, {self.flow_bins}')
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict."""

@@ -26,8 +26,9 @@ UNIT_RATE = (0.0, 1.0)
 
 # dotted field -> (description with unit, (low, high) or None)
 FIELD_DOCS = {
-    'policy.kind': ("'hetstat' (stationary features, CSIL) or 'mlp'; forced to 'mlp' by method "
-                    'csil_mlp; must match pretrained_policy', None),
+    'policy.kind': ("'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline "
+                    "flow) or 'flow_mlp'; forced to 'mlp' by method csil_mlp; must match "
+                    'pretrained_policy', None),
     'policy.hidden_sizes': ('widths of the policy torso layers, units (ELU after each)', None),
     'policy.bottleneck': ('width of the HetStat torso output, units', (1, 65536)),
     'policy.num_features': ('HetStat stationary features, an even count', (2, 1 << 20)),
@@ -41,6 +42,9 @@ FIELD_DOCS = {
                                (-20.0, 5.0)),
     'policy.mlp_log_std_max': ('highest log-std of the MLP policy, log pre-tanh action units',
                                (-20.0, 5.0)),
+    'policy.flow_layers': ('rational-quadratic spline layers of the flow policies, layers',
+                           (1, 64)),
+    'policy.flow_bins': ('bins of each spline of the flow policies, bins', (2, 1024)),
     'critic.hidden_size': ('width of both critic hidden layers, units', (1, 65536)),
     'critic.num_critics': ('critics reduced with min (1 as the reference, 2 = twin)', (1, 16)),
     'bc.steps': ('behavioural cloning Adam steps, steps (0 keeps the untrained policy)',
