@@ -1,6 +1,5 @@
-"""Phase 1: faithful behavioural cloning of the demonstrations (csil-implementation.md)."""
+"""Phase 1: behavioural cloning of the demonstrations (csil-implementation.md)."""
 
-from csil_ros.core import losses
 from csil_ros.core.config import BCConfig
 from csil_ros.core.replay import DemonstrationReplay
 from csil_ros.core.runtime import adam
@@ -12,9 +11,10 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
              generator: torch.Generator, steps: int = None, progress: bool = True,
              on_metrics=None, log_every: int = 500) -> dict:
     """
-    Train policy in place with Adam on the faithful BC loss; return the last metrics.
+    Train policy in place with Adam on its BC loss; return the last metrics.
 
-    on_metrics(step, metrics) is called every log_every steps with float metrics.
+    The loss is policy.bc_loss: the faithful loss for the Gaussian policies, the likelihood for
+    the flows. on_metrics(step, metrics) is called every log_every steps with float metrics.
     """
     steps = config.steps if steps is None else steps
     optimizer = adam(policy.parameters(), config.learning_rate)
@@ -23,8 +23,7 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
                mininterval=1.0)
     for step in bar:
         batch = demos.sample(config.batch_size, generator)
-        loc, cut = policy.faithful(batch.observation)
-        loss, metrics = losses.faithful_bc_loss(loc, cut, batch.action)
+        loss, metrics = policy.bc_loss(batch.observation, batch.action)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

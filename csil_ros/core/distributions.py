@@ -27,6 +27,10 @@ class TanhGaussian:
         self.loc = loc
         self.scale = scale
 
+    def __getitem__(self, index) -> 'TanhGaussian':
+        """Return the distribution of the indexed batch rows."""
+        return TanhGaussian(self.loc[index], self.scale[index])
+
     def _gaussian_log_prob(self, z: torch.Tensor) -> torch.Tensor:
         return -0.5 * ((z - self.loc) / self.scale) ** 2 - torch.log(self.scale) - _LOG_SQRT_2PI
 

@@ -1,14 +1,18 @@
 """
-Policies: the stationary HetStat tanh-Gaussian of CSIL and SAC's heteroscedastic MLP.
+Policies: CSIL's stationary HetStat tanh-Gaussian, SAC's heteroscedastic MLP, and spline flows.
 
 A policy is a model, not an algorithm: the same class serves as the actor being finetuned, the
-reward model and the frozen BC reference. Both map observations to a TanhGaussian.
+reward model and the frozen BC reference. Each maps observations to a distribution with
+log_prob, rsample, mode and row indexing (TanhGaussian, or SplineFlow for the flow kinds), and
+has bc_loss(obs, action) -> (loss, metrics) for Phase 1.
 """
 
 import math
 
+from csil_ros.core import losses
 from csil_ros.core.config import MIN_VAR, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
+from csil_ros.core.flows import likelihood_bc_loss, SplineFlow, SplineParameters
 from csil_ros.core.normalization import ObservationNormalizer
 import torch
 from torch import nn
@@ -142,6 +146,10 @@ class HetStatPolicy(nn.Module):
             torch.sqrt(MIN_VAR + self.variance(f.detach())))
         return loc, TanhGaussian(loc.detach(), cut_scale)
 
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+        """Return the faithful BC loss and its metrics (csil-implementation.md, Phase 1)."""
+        return losses.faithful_bc_loss(*self.faithful(obs), action)
+
 
 class MLPPolicy(nn.Module):
     """SAC's heteroscedastic tanh-Gaussian MLP, log-std squashed into [min, max] (ablation)."""
@@ -174,10 +182,60 @@ class MLPPolicy(nn.Module):
         loc = self.loc_layer(h)
         return loc, TanhGaussian(loc.detach(), self._scale(h.detach()))
 
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+        """Return the faithful BC loss and its metrics, as for HetStat."""
+        return losses.faithful_bc_loss(*self.faithful(obs), action)
+
+
+class StationaryFlowPolicy(HetStatPolicy):
+    """
+    HetStat latent, tanh, then spline flows fed by the stationary features (seed B.1).
+
+    The spline parameters are P f(s) with P zero-initialised and no bias, like the HetStat mean
+    W_loc f(s): at initialisation and wherever f(s) carries nothing learnt the flow is the
+    identity and the policy is the HetStat policy, which itself returns to the prior.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, config: PolicyConfig):
+        super().__init__(obs_dim, action_dim, config)
+        self.spline_head = SplineParameters(config.num_features, action_dim,
+                                            config.flow_layers, config.flow_bins, bias=False)
+
+    def forward(self, obs: torch.Tensor) -> SplineFlow:
+        """Return the action distribution q(a|s)."""
+        f = self.features(obs)
+        return SplineFlow(self._head(f, f), self.spline_head(f), self.config.flow_bins)
+
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+        """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
+        return likelihood_bc_loss(self(obs), action)
+
+
+class FlowMLPPolicy(MLPPolicy):
+    """The non-stationary contrast: SAC's MLP latent, splines fed by the same MLP features."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: PolicyConfig):
+        super().__init__(obs_dim, action_dim, config)
+        self.spline_head = SplineParameters(config.hidden_sizes[-1], action_dim,
+                                            config.flow_layers, config.flow_bins, bias=True)
+
+    def forward(self, obs: torch.Tensor) -> SplineFlow:
+        """Return the action distribution q(a|s)."""
+        h = self.torso(self.normalizer(obs))
+        base = TanhGaussian(self.loc_layer(h), self._scale(h))
+        return SplineFlow(base, self.spline_head(h), self.config.flow_bins)
+
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+        """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
+        return likelihood_bc_loss(self(obs), action)
+
+
+POLICY_CLASSES = {'hetstat': HetStatPolicy, 'mlp': MLPPolicy, 'flow': StationaryFlowPolicy,
+                  'flow_mlp': FlowMLPPolicy}
+
 
 def build_policy(obs_dim: int, action_dim: int, config: PolicyConfig) -> nn.Module:
     """Construct the policy class that config.kind names."""
     if obs_dim < 1 or action_dim < 1:
         raise ValueError(f'obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}')
-    cls = HetStatPolicy if config.kind == 'hetstat' else MLPPolicy
-    return cls(obs_dim, action_dim, config)
+    return POLICY_CLASSES[config.kind](obs_dim, action_dim, config)

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 from csil_ros.core import losses
 from csil_ros.core.config import method_uses_coherent_reward
-from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.replay import Batch
 import torch
 from torch import nn
@@ -134,12 +133,11 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
         next_a = next_dist.rsample(generator)
         next_log_pi = next_dist.log_prob(next_a)
     if coherent:
-        # pi_BC is frozen: its loc and scale need no graph, only log q(a_pi) differentiates
-        # through a_pi. One pass over [s; s'] serves both.
+        # pi_BC is frozen: its parameters need no graph, only log q(a_pi) differentiates
+        # through a_pi. One pass over [s; s'] serves both (split by rows, whatever the class).
         with torch.no_grad():
             ref = nets.reference(torch.cat((obs, next_obs)))
-        ref_now = TanhGaussian(ref.loc[:n], ref.scale[:n])
-        ref_next = TanhGaussian(ref.loc[n:], ref.scale[n:])
+        ref_now, ref_next = ref[:n], ref[n:]
         log_prior = ref_now.log_prob(a_pi)
         next_log_prior = ref_next.log_prob(next_a)
         temperature = s.beta
