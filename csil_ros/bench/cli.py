@@ -20,6 +20,8 @@ BENCHMARKS = {
                 'policy node observation-to-command latency at 100 and 500 Hz under weight swaps'),
     'pipeline': ('csil_ros.bench.pipeline',
                  'online env steps/s of the ROS experiment (lockstep) vs the reference loop'),
+    'sample-efficiency': ('csil_ros.bench.sample_efficiency',
+                          'methods x tasks x demos x seeds through the node suite, resumable'),
 }
 
 

@@ -1,0 +1,194 @@
+"""
+`csil-ros bench sample-efficiency`: methods x tasks x demonstration counts x seeds, resumable.
+
+Each cell runs through the ROS node suite in lockstep (`--transport ros`, the experiment
+runner with the task's `config/experiment_<task>.yaml`) or the single-process reference loop
+(`--transport reference`, the same learner without transport). A finished run (its
+summary.json says complete) is never rerun, so the command can be stopped and restarted at
+will; results go to one folder:
+
+    <results>/<task>/d<demos>/<method>/s<seed>/   one run folder each
+    <results>/aggregate.json                      every cell's curves and summary figures
+    <results>/<task>_d<demos>.png                 learning curves: median and quartiles per method
+
+BC is the deployed starting point: its level is each run's first evaluation (weights version
+1, before any update), so it needs no runs of its own. Scores are success rates (push) or
+normalised returns (R - R_random) / (R_expert - R_random) with the recorded returns of
+sim_bridge/experts/<task>.json. Summaries per cell, over seeds: the final evaluation's median
+and quartiles, and the paper's "highest 25th percentile during learning" (the maximum over
+evaluations of the across-seed 25th percentile).
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+from csil_ros.bench.sample_efficiency_plots import plot_cell
+from csil_ros.contract.schema import load_contract
+from csil_ros.core.config import learner_config_from_dict
+from csil_ros.experiment.config_files import CONFIG_DIR
+from csil_ros.experiment.runner import Experiment, ExperimentSettings, load_parameter_file
+from csil_ros.importer.cli import import_demonstrations
+from csil_ros.nodes.paths import config_file, data_path
+from csil_ros.reference.loop import ReferenceConfig, run
+import numpy as np
+from sim_bridge.tasks import EXPERT_DIR
+import yaml
+
+METHODS = ('csil', 'sqil', 'csil_mlp', 'csil_no_refine')
+
+
+def normaliser(task: str):
+    """Return a function from a raw evaluation row to the task's score."""
+    if task == 'push':
+        return lambda row: row['eval_success_rate']
+    record = EXPERT_DIR / f'{task}.json'
+    if not record.is_file():
+        raise FileNotFoundError(f'no expert record {record}: normalised returns need the expert '
+                                f'and random returns (csil-ros train-expert --task {task})')
+    returns = json.loads(record.read_text())
+    expert, random = returns['expert_return_mean'], returns['random_return_mean']
+    return lambda row: (row['eval_return_mean'] - random) / (expert - random)
+
+
+def parse_override(text: str):
+    """Parse 'section.name=value' (name may be dotted, value YAML) into (section, name, value)."""
+    key, sep, value = text.partition('=')
+    section, dot, name = key.partition('.')
+    if not sep or not dot or not name:
+        raise argparse.ArgumentTypeError(f'expected section.name=value, got {text!r}')
+    return section, name, yaml.safe_load(value)
+
+
+def experiment_sections(task: str, overrides: list) -> dict:
+    """Read the task's experiment file and apply (section, dotted name, value) overrides."""
+    sections = load_parameter_file(CONFIG_DIR / f'experiment_{task}.yaml')
+    for section, name, value in overrides:
+        *groups, leaf = name.split('.')
+        target = sections[section]
+        for group in groups:
+            target = target.setdefault(group, {})
+        target[leaf] = value
+    return sections
+
+
+def run_ros(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
+    """Run one cell through the node suite; return its evaluation rows."""
+    sections = experiment_sections(task, overrides)
+    sections['learner'].update({'method': method, 'seed': seed})
+    sections['sim_bridge']['seed'] = seed
+    sections['replay']['demo_episodes'] = demos
+    if env_steps:
+        sections['policy']['max_env_steps'] = env_steps
+    Experiment(sections, ExperimentSettings(), run_dir, progress=False).run()
+    return load_rows(run_dir)
+
+
+def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
+    """Run one cell in the single-process reference loop, from the same parameter file."""
+    sections = experiment_sections(task, overrides)
+    learner = {key: value for key, value in sections['learner'].items()
+               if key in ('bc', 'critic_pretrain', 'finetune', 'policy', 'critic')}
+    learner.update({'method': method, 'seed': seed, 'torch_threads': 1, 'replay': {
+        'min_online_transitions': sections['learner'].get('min_online_transitions', 10000)}})
+    policy, replay = sections['policy'], sections['replay']
+    run_dir.mkdir(parents=True, exist_ok=True)
+    demo_file = run_dir / 'imported_demos.safetensors'
+    if not demo_file.is_file():  # the same bags, through the same contract, as the replay node
+        contract = load_contract(config_file(replay['contract'], 'contracts'))
+        imported, _, _ = import_demonstrations([str(data_path(b)) for b in replay['bags']],
+                                               contract, progress=False)
+        imported.save(demo_file)
+    config = ReferenceConfig(
+        task=task, method=method, seed=seed, demo_episodes=demos, demos=str(demo_file),
+        env_steps=env_steps or policy['max_env_steps'], eval_every=policy['eval_every_steps'],
+        eval_episodes=policy['eval_episodes'], learner=learner_config_from_dict(learner))
+    run(config, run_dir, resume=True, progress=False)
+    (run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
+    return load_rows(run_dir)
+
+
+def load_rows(run_dir: Path) -> list:
+    """
+    Return a finished run's evaluation rows, BC's level first (env_steps 0).
+
+    The experiment runner's first evaluation is BC's; the reference loop keeps BC's level
+    apart (metrics.json 'bc'), so it is put in front.
+    """
+    metrics = json.loads((run_dir / 'metrics.json').read_text())
+    rows = metrics['evaluations']
+    if rows and rows[0]['env_steps'] == 0:
+        return rows
+    bc = metrics['bc']
+    return [{'env_steps': 0, 'eval_success_rate': bc['success_rate'],
+             'eval_return_mean': bc['return_mean'], 'eval_return_std': bc['return_std']}] + rows
+
+
+def cell_summary(curves: dict) -> dict:
+    """Summarise one (task, demos, method) cell: {seed: [(steps, score)]} over seeds."""
+    steps = sorted(set.intersection(*(set(s for s, _ in c) for c in curves.values())))
+    table = np.array([[dict(c)[s] for s in steps] for c in curves.values()])
+    q25, median, q75 = np.percentile(table, [25, 50, 75], axis=0)
+    return {'seeds': sorted(curves), 'env_steps': steps, 'median': median.tolist(),
+            'q25': q25.tolist(), 'q75': q75.tolist(),
+            'bc_median': float(np.median(table[:, 0])),
+            'final_median': float(median[-1]), 'final_q25': float(q25[-1]),
+            'final_q75': float(q75[-1]), 'highest_q25': float(q25.max())}
+
+
+def main(argv=None) -> int:
+    """Run (or resume) the grid, aggregate, plot; --json prints the aggregate last."""
+    parser = argparse.ArgumentParser(prog='csil-ros bench sample-efficiency',
+                                     description=__doc__.strip().splitlines()[0],
+                                     epilog=__doc__.split('\n\n', 1)[1],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', nargs='+', default=['push'])
+    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
+    parser.add_argument('--demos', nargs='+', type=int, default=[10])
+    parser.add_argument('--seeds', nargs='+', type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument('--env-steps', type=int, default=0,
+                        help='collected steps per run (0: the experiment file\'s budget)')
+    parser.add_argument('--transport', choices=('ros', 'reference'), default='ros')
+    parser.add_argument('--results', default='runs/sample_efficiency')
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        type=parse_override, metavar='SECTION.NAME=VALUE',
+                        help='override a parameter of the experiment file, e.g. '
+                        'learner.bc.steps=2000 (repeatable)')
+    parser.add_argument('--json', action='store_true')
+    args = parser.parse_args(argv)
+    results = Path(args.results)
+    runner = run_ros if args.transport == 'ros' else run_reference
+    aggregate = {'transport': args.transport, 'cells': []}
+    for task in args.tasks:
+        score = normaliser(task)
+        for demos in args.demos:
+            cells = {}
+            for method in args.methods:
+                curves = {}
+                for seed in args.seeds:
+                    run_dir = results / task / f'd{demos}' / method / f's{seed}'
+                    summary = run_dir / 'summary.json'
+                    if summary.is_file() and json.loads(summary.read_text()).get('complete'):
+                        rows = load_rows(run_dir)
+                    else:
+                        print(f'running {task} d{demos} {method} seed {seed} ...', flush=True)
+                        rows = runner(task, method, demos, seed, args.env_steps, run_dir,
+                                      args.overrides)
+                    curves[seed] = [(row['env_steps'], score(row)) for row in rows]
+                cells[method] = cell_summary(curves)
+                aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
+                                           **cells[method]})
+                print(f'{task} d{demos} {method}: BC {cells[method]["bc_median"]:.2f} -> final '
+                      f'median {cells[method]["final_median"]:.2f} (IQR '
+                      f'{cells[method]["final_q25"]:.2f}-{cells[method]["final_q75"]:.2f}), '
+                      f'highest 25th pct {cells[method]["highest_q25"]:.2f}', flush=True)
+            plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
+    results.mkdir(parents=True, exist_ok=True)
+    (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
+    if args.json:
+        print(json.dumps(aggregate))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
