@@ -1,5 +1,5 @@
 """
-`csil-ros bench pipeline`: environment steps per second of the ROS experiment vs the reference loop.
+`csil-ros bench pipeline`: env steps per second of the ROS experiment vs the reference loop.
 
 Both run the same CSIL learner settings on the push task with one update per collected step
 (BC and critic pretraining cut short, since they are not what is measured): the single-process

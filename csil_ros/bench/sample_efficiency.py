@@ -126,7 +126,7 @@ def load_rows(run_dir: Path) -> list:
 
 def cell_summary(curves: dict) -> dict:
     """Summarise one (task, demos, method) cell: {seed: [(steps, score)]} over seeds."""
-    steps = sorted(set.intersection(*(set(s for s, _ in c) for c in curves.values())))
+    steps = sorted(set.intersection(*({s for s, _ in c} for c in curves.values())))
     table = np.array([[dict(c)[s] for s in steps] for c in curves.values()])
     q25, median, q75 = np.percentile(table, [25, 50, 75], axis=0)
     return {'seeds': sorted(curves), 'env_steps': steps, 'median': median.tolist(),
@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     parser.add_argument('--demos', nargs='+', type=int, default=[10])
     parser.add_argument('--seeds', nargs='+', type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument('--env-steps', type=int, default=0,
-                        help='collected steps per run (0: the experiment file\'s budget)')
+                        help="collected steps per run (0: the experiment file's budget)")
     parser.add_argument('--transport', choices=('ros', 'reference'), default='ros')
     parser.add_argument('--results', default='runs/sample_efficiency')
     parser.add_argument('--set', dest='overrides', action='append', default=[],

@@ -22,7 +22,7 @@ SECTION_ORDER = ('experiment', 'sim_bridge', 'replay', 'learner', 'policy')
 # node defaults. Demonstrations come from the bundled bags; the budget is sized for this
 # project's 2-core reference machine (README, "Two commands").
 EXPERIMENTS = {
-    'push': ('Default experiment: CSIL finetuning on the push task from 10 bundled demonstrations.', {
+    'push': ('Default experiment: CSIL finetuning on push from 10 bundled demonstrations.', {
         'sim_bridge': {'task': 'push', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/push_demos_mcap'], 'contract': 'push',
                    'demo_episodes': 10},
