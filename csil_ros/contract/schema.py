@@ -29,6 +29,7 @@ class MessageFeature:
     fields: tuple  # dotted paths; with joints: the JointState arrays (position, velocity, ...)
     joints: tuple  # joint names in output order; empty: plain field paths
     scale: tuple  # one factor for all values, or one per value; empty: unscaled
+    clip: tuple  # (low, high) every value is clipped to, after scaling; empty: unclipped
     stamps: str  # 'receive' (bag time) or 'header' (header.stamp) places messages in time
     rule: str  # alignment rule for this topic (default: the contract's); unused for the action
     tolerance_s: float  # its tolerance for 'nearest' and 'drop'
@@ -123,13 +124,17 @@ def _message_feature(section, name, alignment, observed=True):
     fields = section.strings('field' if has_field else 'fields')
     joints = section.strings('joints', ())
     scale = section.numbers('scale', ())
-    # Only observations are aligned; the action's own messages are the steps.
+    # Only observations are clipped (an action saturates at its bounds) and aligned (the
+    # action's own messages are the steps): the action's Section rejects these keys as unknown.
+    clip = section.numbers('clip', ()) if observed else ()
+    if clip and not (len(clip) == 2 and clip[0] < clip[1]):
+        section.fail(f'must be [low, high] with low < high, got {list(clip)}', 'clip')
     rule = section.choice('rule', RULES, alignment.rule) if observed else alignment.rule
     tolerance = (float(section.get('tolerance_s', (int, float), alignment.tolerance_s,
                                    check=lambda v: v > 0)) if observed
                  else alignment.tolerance_s)
     return MessageFeature(name=name, topic=_topic(section), msgtype=_msgtype(section),
-                          fields=fields, joints=joints, scale=scale,
+                          fields=fields, joints=joints, scale=scale, clip=clip,
                           stamps=section.choice('stamps', STAMPS, alignment.stamps),
                           rule=rule, tolerance_s=tolerance)
 

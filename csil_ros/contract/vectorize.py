@@ -115,7 +115,7 @@ class TopicVectorizer:
         self.topic, self.msgtype = topic, msgtype
         self.slices, self.labels, self._ops = {}, [], []
         joint_readers = {}  # joint list -> the _JointReader shared by its features
-        scale, offset = [], 0
+        scale, low, high, offset = [], [], [], 0
         for feature in features:
             where = f'{feature.name} ({topic}, {msgtype})'
             start = offset
@@ -137,10 +137,13 @@ class TopicVectorizer:
                 raise ContractError(f'{where}: scale has {len(feature.scale)} factors for '
                                     f'{size} values')
             scale.extend(np.broadcast_to(feature.scale or (1.0,), size))
+            low.extend([feature.clip[0] if feature.clip else -np.inf] * size)
+            high.extend([feature.clip[1] if feature.clip else np.inf] * size)
             self.slices[feature.name] = slice(start, offset)
         self.size = offset
         scale = np.asarray(scale, dtype=np.float64)
         self._scale = None if np.all(scale == 1.0) else scale
+        self._clip = (np.asarray(low), np.asarray(high)) if np.isfinite(low + high).any() else None
 
     def _compile_paths(self, feature, fielddefs, offset, where):
         leaves = [leaf for path in feature.fields
@@ -174,6 +177,8 @@ class TopicVectorizer:
             op(msg, out)
         if self._scale is not None:
             out *= self._scale
+        if self._clip is not None:
+            np.clip(out, *self._clip, out=out)
         return out
 
 

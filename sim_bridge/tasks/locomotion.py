@@ -21,6 +21,12 @@ where ``*_q`` means the actuated joints reordered from ``joint_names`` (actuator
 the model's joint order (they differ for Ant), and the root entries are the generalised
 coordinates of the unactuated root joints (``root_joint_names``: rootx, rootz, rooty for the
 planar walkers; the free joint, 7 positions xyz + quaternion wxyz and 6 velocities, for Ant).
+
+Ant's reset normalises the free joint's quaternion: Gymnasium's reset noise is added to every
+qpos entry, the quaternion's too, and its first observation would hold a non-unit quaternion
+that no pose message (``base_pose``) carries. MuJoCo normalises the quaternion itself in
+kinematics and after every step, so the state is physically the same; only that first
+observation changes, to what the bridge's messages give.
 """
 
 from csil_ros.core.spaces import ActionBounds
@@ -74,11 +80,17 @@ class LocomotionTask(gymnasium.Wrapper):
         self._root_qpos = np.concatenate([_addresses(model, j, True) for j in root])
         self._root_qvel = np.concatenate([_addresses(model, j, False) for j in root])
         self._root_body = int(model.jnt_bodyid[root[0]])
+        free = [j for j in root if int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)]
+        self._free_quaternion = _addresses(model, free[0], True)[3:] if free else None
         self._scratch = mujoco.MjData(model)
 
     def reset(self, *, seed=None, options=None):
-        """Reset the wrapped env; returns a float32 observation."""
+        """Reset the wrapped env (a free joint's quaternion normalised); float32 observation."""
         obs, info = self.env.reset(seed=seed, options=options)
+        if self._free_quaternion is not None:
+            qpos = self.env.unwrapped.data.qpos
+            qpos[self._free_quaternion] /= np.linalg.norm(qpos[self._free_quaternion])
+            return self.observation_from_state(self.robot_state()), info
         return obs.astype(np.float32), info
 
     def step(self, action):
