@@ -1,4 +1,4 @@
-# Default experiment: CSIL finetuning on the push task from 10 bundled demonstrations.
+# Default experiment: CSIL finetuning on push from 10 bundled demonstrations.
 #
 #   csil-ros experiment --config config/experiment_push.yaml
 #

@@ -4,15 +4,19 @@ The locomotion contracts (config/contracts/<task>.yaml) give each Gymnasium env'
 The bridge's own messages (sim_bridge.messages, what node.py publishes and the recorder writes)
 are serialised as over DDS and read back two ways, as rclpy messages (the policy node's
 LiveObservation) and as rosbags messages (the importer's decoder); both must give the env's
-observation. A recorded bag imports through the contract with the expert's own actions.
+observation. A recorded bag imports through the contract with the expert's own actions, and
+each task's experiment file names its contract and, while its bag is missing, says how to make it.
 """
 
 from csil_ros.contract import compile_contract, contract_from_dict, ContractError, load_contract
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
+from csil_ros.experiment.config_files import CONFIG_DIR
+from csil_ros.experiment.runner import load_parameter_file
 from csil_ros.importer.cli import import_demonstrations
 from csil_ros.importer.typestores import CdrDecoder
+from csil_ros.nodes.replay_node import load_demonstrations
 import gymnasium
 from import_fixtures import JAZZY, REPO
 import numpy as np
@@ -173,3 +177,20 @@ def test_recorded_bag_imports_with_the_experts_observations_and_actions(
     np.testing.assert_allclose(data.action, acted, rtol=0, atol=1e-5)
     within = data.episode_index[1:] == data.episode_index[:-1]
     np.testing.assert_array_equal(data.observation[1:][within], data.next_observation[:-1][within])
+
+
+@pytest.mark.parametrize('task', TASKS)
+def test_experiment_file_uses_the_contract_and_a_missing_bag_says_how_to_record_it(
+        task, tmp_path):
+    sections = load_parameter_file(CONFIG_DIR / f'experiment_{task}.yaml')
+    replay = sections['replay']
+    assert sections['sim_bridge']['task'] == task and sections['policy']['contract'] == task
+    assert replay['contract'] == task and replay['bags'] == [f'sim_bridge/bags/{task}_demos_mcap']
+    replay['bags'] = [str(tmp_path / f'{task}_demos_mcap')]  # not there, as today's bag
+    with pytest.raises(ValueError) as error:
+        load_demonstrations(replay.get)
+    text = str(error.value)
+    assert text.startswith(f'no demonstration bag at {tmp_path / f"{task}_demos_mcap"} ')
+    assert f'`csil-ros train-expert --task {task}`' in text
+    assert (f'`csil-ros record-demos --task {task} --episodes 25 -o '
+            f'{tmp_path / f"{task}_demos_mcap"}`') in text

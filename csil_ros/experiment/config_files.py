@@ -37,6 +37,39 @@ EXPERIMENTS = {
 }
 
 
+def _locomotion(task: str, title: str) -> tuple:
+    """
+    Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
+
+    The demonstration bag is not bundled yet: `csil-ros train-expert --task <task>`, then
+    `csil-ros record-demos --task <task> -o sim_bridge/bags/<task>_demos_mcap`; until then the
+    replay node exits at start saying so.
+    """
+    return (f'CSIL finetuning on {title} from 10 demonstrations of a SAC expert.', {
+        # 100k steps with CSIL's ~30 updates/s on 2 cores (README) take about an hour plus
+        # 25k BC steps and the evaluations: room for both, and for BC before the first weights.
+        'experiment': {'timeout_s': 14400.0, 'startup_timeout_s': 1800.0},
+        'sim_bridge': {'task': task, 'mode': 'lockstep'},
+        'replay': {'bags': [f'sim_bridge/bags/{task}_demos_mcap'], 'contract': task,
+                   'demo_episodes': 10},
+        # The paper's settings (shared/reference/csil-implementation.md), written out so that
+        # a change of the node defaults does not change these experiments.
+        'learner': {'method': 'csil', 'bc.steps': 25000, 'critic_pretrain.steps': 5000,
+                    'min_online_transitions': 10000},
+        # The paper runs 250k environment steps; 100k fit this project's 2-core machine.
+        'policy': {'contract': task, 'trigger': 'observation', 'pace_to_learner': True,
+                   'eval_every_steps': 10000, 'eval_episodes': 10, 'max_env_steps': 100000},
+    })
+
+
+EXPERIMENTS.update({
+    'hopper': _locomotion('hopper', 'Hopper-v5'),
+    'halfcheetah': _locomotion('halfcheetah', 'HalfCheetah-v5'),
+    'walker2d': _locomotion('walker2d', 'Walker2d-v5'),
+    'ant': _locomotion('ant', 'Ant-v5 (no contact forces in the observation)'),
+})
+
+
 def parameter_tables() -> dict:
     """Return {section: {name: (default, description, limits, read_only)}} for every section."""
     tables = {'experiment': {

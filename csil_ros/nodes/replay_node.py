@@ -26,7 +26,7 @@ from csil_ros.importer.cli import import_demonstrations, ImportFailed
 from csil_ros.importer.reader import BagError
 from csil_ros.nodes import messages
 from csil_ros.nodes.parameters import declare, descriptor, help_text
-from csil_ros.nodes.paths import config_file, data_path
+from csil_ros.nodes.paths import config_file, data_path, package_roots
 from csil_ros.store import StoreCorruption, StoreError, TransitionStore, valid_ids
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -74,6 +74,16 @@ def _sizes_from_contract(name):
     return contract, compile_contract(contract).size, contract.bounds.dim
 
 
+def _missing_bags(missing, task):
+    """Say which demonstration bags do not exist, where they were looked for, how to make one."""
+    where = ', '.join(['the working directory'] + [str(root) for root in package_roots()])
+    return (f'no demonstration bag at {", ".join(missing)} (relative paths are looked for in '
+            f'{where}). To record one for a sim_bridge task: `csil-ros train-expert --task '
+            f'{task}` (locomotion tasks only: a SAC expert, CPU hours), then `csil-ros '
+            f'record-demos --task {task} --episodes 25 -o {missing[0]}`. A robot gives its own '
+            f'bags, or `demonstrations` (csil-ros import-demos)')
+
+
 def load_demonstrations(value):
     """Return (DemonstrationSet or None, contract or None, obs_dim, action_dim) per parameters."""
     bags, contract = value('bags'), None
@@ -85,7 +95,11 @@ def load_demonstrations(value):
     if bags:
         if contract is None:
             raise ValueError('`bags` are imported through a contract: set `contract`')
-        demos, _, _ = import_demonstrations([str(data_path(b)) for b in bags], contract,
+        paths = [data_path(b) for b in bags]
+        missing = [str(path) for path in paths if not path.exists()]
+        if missing:
+            raise ValueError(_missing_bags(missing, contract.name))
+        demos, _, _ = import_demonstrations([str(path) for path in paths], contract,
                                             progress=False)
     elif value('demonstrations'):
         demos = DemonstrationSet.load(data_path(value('demonstrations')))
