@@ -5,8 +5,10 @@ import json
 
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.serialization import policy_from_bytes
-from csil_ros.reference.loop import main
+from csil_ros.reference.loop import load_config, main, ReferenceRun
+import numpy as np
 import pytest
+import torch
 
 TINY = [
     '--task', 'push', '--demo-episodes', '2', '--env-steps', '300', '--eval-every', '150',
@@ -65,3 +67,18 @@ def test_bad_config_is_a_clear_error(tmp_path, capsys):
     path.write_text('learner:\n  bc: {stepz: 3}\n')
     assert main(['--config', str(path)]) == 2
     assert 'unknown keys in learner.bc' in capsys.readouterr().err
+
+
+def test_exploration_scale_multiplies_the_pre_tanh_spread_of_online_actions(tmp_path):
+    config = load_config(_config(tmp_path), {'task': 'push', 'demo_episodes': 2, 'threads': 1})
+    run = ReferenceRun(config, tmp_path, progress=False)
+    obs = run.env.reset(seed=0)[0]
+    with torch.no_grad():
+        dist = run.learner.policy(torch.as_tensor(obs))
+    spreads = {}
+    for scale in (1.0, 2.0):
+        run.config.exploration_scale = scale
+        pre_tanh = np.arctanh(np.stack([run._explore(obs) for _ in range(400)]))
+        spreads[scale] = (pre_tanh - dist.loc.numpy()).std(0) / dist.scale.numpy()
+    assert np.allclose(spreads[1.0], 1.0, atol=0.15)
+    assert np.allclose(spreads[2.0], 2.0, atol=0.3)

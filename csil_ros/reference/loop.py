@@ -43,6 +43,10 @@ class ReferenceConfig:
     eval_every: int = 2_000
     eval_episodes: int = 20
     checkpoint_every: int = 5_000
+    # Online actions are tanh(loc + exploration_scale * std * eps) of the actor; 1 samples the
+    # actor itself (the reference). pi_BC's std is ~0.03 on push, too little action variety
+    # for the critic to learn how actions matter; the learner is off-policy either way.
+    exploration_scale: float = 1.0
     run_dir: str = ''  # empty: runs/reference/<task>-<method>-s<seed>
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
@@ -95,6 +99,16 @@ class ReferenceRun:
         self.learner = Learner(obs_dim, action_dim, config.learner, self.demos)
         self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
 
+    def _explore(self, obs):
+        scale = self.config.exploration_scale
+        if scale == 1.0:
+            return self.learner.act(obs)
+        learner = self.learner
+        with torch.no_grad():
+            dist = learner.policy(torch.as_tensor(obs, dtype=torch.float32, device=learner.device))
+            eps = torch.randn(dist.loc.shape, generator=learner.generator, device=learner.device)
+            return torch.tanh(dist.loc + scale * dist.scale * eps).cpu().numpy()
+
     def _evaluate(self):
         return evaluate(self.eval_env, lambda o: self.learner.act(o, deterministic=True),
                         self.config.eval_episodes, EVAL_SEED_OFFSET + self.config.seed * 1000)
@@ -131,7 +145,7 @@ class ReferenceRun:
                    unit='step', disable=not self.progress, mininterval=1.0)
         metrics = {}
         while self.env_steps < cfg.env_steps:
-            action = self.learner.act(obs)
+            action = self._explore(obs)
             next_obs, _, terminated, truncated, _ = self.env.step(action)
             self.learner.online_replay.add(obs, action, 0.0, next_obs, terminated)
             obs = next_obs
@@ -241,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--env-steps', dest='env_steps', type=int)
     parser.add_argument('--eval-every', dest='eval_every', type=int)
     parser.add_argument('--eval-episodes', dest='eval_episodes', type=int)
+    parser.add_argument('--exploration-scale', dest='exploration_scale', type=float,
+                        help='multiplies the actor std when acting online (1: the actor)')
     parser.add_argument('--run-dir', dest='run_dir')
     parser.add_argument('--threads', type=int, help='torch CPU threads (0: one per core)')
     parser.add_argument('--device', help='cpu or cuda[:N]')
