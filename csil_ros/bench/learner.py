@@ -1,10 +1,11 @@
 """
 `csil-ros bench learner`: update steps per second of CSIL and SAC against the matmul roofline.
 
-CSIL at the default sizes (HetStat policy, 256 demo + 256 online transitions, the default
-task's observation and action sizes) and a plain SAC update with the same widths (MLP policy,
-512 online transitions) for scale. The roofline is this machine's measured float32 GEMM rate;
-roofline_fraction = FLOPs per CSIL update x updates per second / that rate.
+CSIL at the default sizes (HetStat policy, or the class --policy names; 256 demo + 256 online
+transitions, the default task's observation and action sizes) and a plain SAC update with the
+same widths (MLP policy, 512 online transitions) for scale. The roofline is this machine's
+measured float32 GEMM rate; roofline_fraction = FLOPs per CSIL update x updates per second /
+that rate.
 """
 
 import argparse
@@ -12,7 +13,7 @@ import json
 import time
 
 from csil_ros.bench.flops import count_flops, matmul_gflops
-from csil_ros.core.config import LearnerConfig, PolicyConfig, ReplayConfig
+from csil_ros.core.config import LearnerConfig, POLICY_KINDS, PolicyConfig, ReplayConfig
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
 import numpy as np
@@ -55,7 +56,7 @@ def run(seconds: float, obs_dim: int, action_dim: int, policy: str, threads: int
     """Measure and return the report."""
     if threads:
         torch.set_num_threads(threads)
-    method = 'csil' if policy == 'hetstat' else 'csil_mlp'
+    method = 'csil_mlp' if policy == 'mlp' else 'csil'
     csil = _learner(method, obs_dim, action_dim, policy, threads)
     sac = _learner('sac', obs_dim, action_dim, 'mlp', threads)
     csil_flops = count_flops(csil.update)
@@ -84,7 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument('--seconds', type=float, default=10.0, help='timing per case')
     parser.add_argument('--obs-dim', type=int, default=DEFAULT_OBS_DIM)
     parser.add_argument('--action-dim', type=int, default=DEFAULT_ACTION_DIM)
-    parser.add_argument('--policy', choices=('hetstat', 'mlp'), default='hetstat')
+    parser.add_argument('--policy', choices=POLICY_KINDS, default='hetstat',
+                        help='policy class of the CSIL learner (SAC keeps the MLP)')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--json', action='store_true', help='JSON object as the last line')
     args = parser.parse_args(argv)
