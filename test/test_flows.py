@@ -5,13 +5,15 @@ import math
 from core_fixtures import ACTION_DIM, fill_online, OBS_DIM, random_demos, small_config
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
-from csil_ros.core.flows import spline_parameter_count, SplineFlow
+from csil_ros.core.flows import (spline_forward, spline_inverse, spline_knots,
+                                 spline_parameter_count, SplineFlow)
 from csil_ros.core.learning import Learner
 from csil_ros.core.policies import build_policy, HetStatPolicy
 from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes, PolicyFormatError
 import numpy as np
 import pytest
 import torch
+from zuko.transforms import MonotonicRQSTransform
 
 torch.set_num_threads(1)
 SMALL = {'hidden_sizes': (16,), 'num_features': 32}
@@ -38,7 +40,7 @@ def _random_flow(action_dim=1, layers=5, bins=8, seed=0, batch=1):
     scale = 0.2 + 0.6 * torch.rand(batch, action_dim, generator=gen, dtype=torch.float64)
     params = 1.5 * torch.randn(batch, layers, action_dim, spline_parameter_count(bins),
                                generator=gen, dtype=torch.float64)
-    return SplineFlow(TanhGaussian(loc, scale), params, bins)
+    return SplineFlow.from_parameters(TanhGaussian(loc, scale), params, bins)
 
 
 def test_stationary_flow_is_the_hetstat_policy_at_initialisation():
@@ -66,13 +68,28 @@ def test_zero_spline_parameters_are_the_identity(kind):
     assert torch.allclose(ladj, torch.zeros(32), atol=1e-5)
 
 
+def test_spline_equals_zukos_monotonic_rqs_transform_on_the_unit_interval():
+    gen = torch.Generator().manual_seed(2)
+    bins = 6
+    params = 3.0 * torch.randn(200, 2, spline_parameter_count(bins), generator=gen,
+                               dtype=torch.float64)
+    zuko = MonotonicRQSTransform(params[..., :bins], params[..., bins:2 * bins],
+                                 params[..., 2 * bins:], bound=1.0)
+    knots = spline_knots(params, bins)
+    x = torch.rand(200, 2, generator=gen, dtype=torch.float64) * 2.4 - 1.2  # some outside
+    y, ladj = spline_forward(knots, x)
+    zuko_y, zuko_ladj = zuko.call_and_ladj(x)
+    assert torch.allclose(y, zuko_y, atol=1e-12) and torch.allclose(ladj, zuko_ladj, atol=1e-10)
+    back, back_ladj = spline_inverse(knots, y)
+    assert torch.allclose(back, zuko.inv(y), atol=1e-10) and torch.allclose(back, x, atol=1e-9)
+    assert torch.allclose(back_ladj, ladj, atol=1e-8)
+
+
 def test_density_integrates_to_one_on_the_action_interval():
     for seed in range(3):
         dist = _random_flow(seed=seed)
         grid = torch.linspace(-1.0, 1.0, 200_001, dtype=torch.float64)[:, None]
-        wide = SplineFlow(dist.base[[0] * len(grid)], dist.params.expand(len(grid), -1, -1, -1),
-                          dist.bins)
-        density = wide.log_prob(grid).exp()
+        density = dist[[0] * len(grid)].log_prob(grid).exp()
         mass = torch.trapezoid(density, grid[:, 0]).item()
         assert abs(mass - 1.0) < 2e-3, f'seed {seed}: density integrates to {mass}'
 

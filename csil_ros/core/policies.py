@@ -204,7 +204,8 @@ class StationaryFlowPolicy(HetStatPolicy):
     def forward(self, obs: torch.Tensor) -> SplineFlow:
         """Return the action distribution q(a|s)."""
         f = self.features(obs)
-        return SplineFlow(self._head(f, f), self.spline_head(f), self.config.flow_bins)
+        return SplineFlow.from_parameters(self._head(f, f), self.spline_head(f),
+                                          self.config.flow_bins)
 
     def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
         """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
@@ -223,7 +224,7 @@ class FlowMLPPolicy(MLPPolicy):
         """Return the action distribution q(a|s)."""
         h = self.torso(self.normalizer(obs))
         base = TanhGaussian(self.loc_layer(h), self._scale(h))
-        return SplineFlow(base, self.spline_head(h), self.config.flow_bins)
+        return SplineFlow.from_parameters(base, self.spline_head(h), self.config.flow_bins)
 
     def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
         """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
