@@ -283,9 +283,23 @@ policy:
     seed: 0
     # torch threads for inference. Range 1 .. 256. Default: 1. Read-only.
     torch_threads: 1
-    # s, timer trigger: an observation older than this gets no command (counted); any trigger:
-    # /diagnostics warns when no observation arrived for this long. Range 0.001 .. 3600.0. Default:
-    # 0.5. Read-only.
+    # s: an observation is stale when it is older than this (timer trigger: the safe behaviour goes
+    # out at every tick until a fresh one arrives), or when the node answered it and no new one
+    # arrived for this long (observation trigger: an ERROR spell, and the safe behaviour answers
+    # the first observation after it); never while the node waits on purpose (no weights yet,
+    # paced, done). Range 0.001 .. 3600.0. Default: 0.5. Read-only.
     stale_observation_timeout_s: 0.5
+    # what the robot gets instead of a command computed from a bad (NaN/inf, not fitting the
+    # contract) or stale observation: 'hold' (the last command again; nothing before the first),
+    # 'fixed' (safe_command) or 'silent' (nothing). Default: hold. Read-only.
+    safe_behaviour: hold
+    # the command's physical units (push: rad/s): the command of safe_behaviour 'fixed', one value
+    # per command dimension in the contract order, or one value for all; within the contract
+    # bounds; default 0 = stop, for velocity control. Default: [0.0]. Read-only.
+    safe_command: [0.0]
+    # the command's physical units per command sent: the most a value may change from the last
+    # command (the limited command is sent and its action recorded); 0 = no limit. Range 0.0 ..
+    # 1000000000.0. Default: 0.0. Read-only.
+    max_command_change: 0.0
     # s, period of the /diagnostics status. Range 0.1 .. 60.0. Default: 1.0. Read-only.
     diagnostics_period_s: 1.0

@@ -8,9 +8,14 @@ loaded with torch.load(weights_only=True), which cannot execute code.
 
 import os
 from pathlib import Path
+import pickle
 import tempfile
 
+from csil_ros.core.formats import foreign_format
 import torch
+
+ZIP_MAGIC = b'PK\x03\x04'
+UNPICKLER_ERROR = 'WeightsUnpickler error:'  # torch's reason follows this in its message
 
 
 def save_checkpoint(path, state: dict) -> Path:
@@ -38,8 +43,28 @@ def save_checkpoint(path, state: dict) -> Path:
 
 
 def load_checkpoint(path) -> dict:
-    """Read a checkpoint written by save_checkpoint; never unpickles arbitrary objects."""
+    """
+    Read a checkpoint written by save_checkpoint; never unpickles arbitrary objects.
+
+    Raise ValueError for a file that is not one: torch's weights-only loader refuses any
+    object other than tensors and plain containers before creating it.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f'no checkpoint at {path}')
-    return torch.load(path, map_location='cpu', weights_only=True)
+    with open(path, 'rb') as handle:
+        head = handle.read(8)
+    if not head.startswith(ZIP_MAGIC):  # what torch.save writes; a bare pickle is not read
+        raise ValueError(f'{path} is not a csil_ros checkpoint '
+                         f'({foreign_format(head) or "not a zip archive"}): refused unread')
+    try:
+        state = torch.load(path, map_location='cpu', weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as err:
+        text = str(err)
+        reason = (text.split(UNPICKLER_ERROR, 1)[1].strip().split('\n')[0].split('. ')[0]
+                  if UNPICKLER_ERROR in text else text.strip().split('\n')[0])
+        raise ValueError(f'{path} is not a csil_ros checkpoint of tensors and plain '
+                         f'containers: refused ({reason})') from None
+    if not isinstance(state, dict):
+        raise ValueError(f'{path} holds a {type(state).__name__}, not a checkpoint dict')
+    return state

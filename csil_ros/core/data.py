@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import json
 from pathlib import Path
 
+from csil_ros.core.formats import check_not_foreign
 import numpy as np
 from safetensors import safe_open, SafetensorError
 from safetensors.numpy import load, load_file, save, save_file
@@ -112,13 +113,19 @@ class DemonstrationSet:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f'no demonstration file at {path}')
-        with safe_open(str(path), framework='numpy') as handle:
-            meta = handle.metadata() or {}
-        return cls._from_arrays(meta, lambda: load_file(str(path)), str(path))
+        with open(path, 'rb') as handle:
+            check_not_foreign(handle.read(8), str(path))
+        try:
+            with safe_open(str(path), framework='numpy') as handle:
+                meta = handle.metadata() or {}
+            return cls._from_arrays(meta, lambda: load_file(str(path)), str(path))
+        except SafetensorError as err:
+            raise ValueError(f'{path} is not valid safetensors data: {err}') from None
 
     @classmethod
     def from_bytes(cls, data: bytes, source: str = 'the message') -> 'DemonstrationSet':
         """Parse the bytes of to_bytes (or of a saved file); raise ValueError if they are not."""
+        check_not_foreign(data, source)
         try:
             size = int.from_bytes(data[:8], 'little')
             header = json.loads(bytes(data[8:8 + size])) if 0 < size <= len(data) - 8 else None

@@ -12,6 +12,7 @@ import json
 import struct
 
 from csil_ros.core.config import PolicyConfig
+from csil_ros.core.formats import check_not_foreign
 from csil_ros.core.policies import build_policy
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
@@ -74,6 +75,10 @@ def read_policy_metadata(data: bytes) -> dict:
         raise PolicyFormatError(f'policy is {len(data)} bytes, above the {MAX_POLICY_BYTES} cap')
     if len(data) < 8:
         raise PolicyFormatError(f'policy data truncated: {len(data)} bytes, no header')
+    try:
+        check_not_foreign(data, 'policy data')
+    except ValueError as err:
+        raise PolicyFormatError(str(err)) from None
     (header_len,) = struct.unpack('<Q', bytes(data[:8]))
     if header_len > MAX_HEADER_BYTES or header_len > len(data) - 8:
         raise PolicyFormatError(

@@ -158,6 +158,7 @@ class _Entry:
     version: int = 0  # weights version of that action
     mode: str = None  # the decision's mode for that action
     passed: bool = False  # superseded or refused without an action: never an action source
+    cut: bool = False  # the safe behaviour came after its action: no transition from it
 
 
 @dataclass
@@ -201,6 +202,7 @@ class EpisodeTracker:
         self.next_number = None  # number of the episode the next observation opens
         self.ended_mode = None  # mode of the episode that closed last
         self.latest = None  # the newest _Entry
+        self.last_acted = None  # the newest _Entry with an action
         self.since_end = 0  # new observations since the last end event (or since starting)
         self.seen_end = False
         self.rows, self.reports = [], []
@@ -252,6 +254,7 @@ class EpisodeTracker:
         entry = self.latest
         entry.action, entry.version = np.asarray(action, dtype=np.float32), int(version)
         entry.mode = decision.mode
+        self.last_acted = entry
         episode = self.episode
         if not self.anchored or episode is None:
             return
@@ -262,6 +265,21 @@ class EpisodeTracker:
         if episode.recorded and episode.pending is None:
             episode.pending = episode.count - 1
         self._advance(episode)
+
+    def interrupt(self):
+        """
+        Note that the safe behaviour answered instead of the policy (a bad or stale observation).
+
+        No action is computed from the newest observation any more, and the transition of the
+        latest action is dropped (counted): what followed it was not that action's doing, or
+        not observed. Recording resumes with the next action.
+        """
+        entry = self.latest
+        if entry is not None and entry.action is None and not entry.passed:
+            self._pass(entry)
+        if self.last_acted is not None and not self.last_acted.cut:
+            self.last_acted.cut = True
+            self.counts['interrupted'] += 1
 
     def start(self, number: int):
         """Take a start event for episode `number`."""
@@ -396,6 +414,9 @@ class EpisodeTracker:
 
     def _transition(self, episode, i, j, flags):
         entry, following = episode.entries[i], episode.entries[j]
+        if entry.cut:
+            self.counts['dropped_interrupted'] += 1
+            return
         if following.observation is None:
             self.counts['dropped_invalid_final'] += 1
             return

@@ -27,6 +27,7 @@ from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.rate_limiter import RateLimiter
 from csil_ros.core.runtime import resolve_device, set_torch_threads
+from csil_ros.core.serialization import policy_info, PolicyFormatError
 from csil_ros.nodes.learner_parameters import learner_config, PARAMETERS, run_paths
 from csil_ros.nodes.learner_worker import LearnerWorker, WorkerSettings
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTRATIONS_TOPIC,
@@ -73,8 +74,13 @@ class LearnerNode(Node):
                 raise ValueError(f'{self.paths["checkpoint"]} is a {self.resume["node"]["method"]}'
                                  f' run, not {self.config.method}: use another run_dir')
         pretrained = self.values['pretrained_policy']
-        if pretrained and not self.resume and not Path(pretrained).is_file():
-            raise FileNotFoundError(f'pretrained_policy: no file at {pretrained}')
+        if pretrained and not self.resume:
+            if not Path(pretrained).is_file():
+                raise FileNotFoundError(f'pretrained_policy: no file at {pretrained}')
+            try:  # refuse a file that is not a policy now, not after the demonstrations came
+                policy_info(Path(pretrained).read_bytes())
+            except PolicyFormatError as err:
+                raise ValueError(f'pretrained_policy {pretrained}: {err}') from None
         counts = self.resume['node'] if self.resume else {}
         self.limiter = RateLimiter(self.values['updates_per_transition'],
                                    self.values['min_online_transitions'],

@@ -66,6 +66,7 @@ STREAM_HEADER = ('replay_seq',) + TRANSITION_HEADER
 
 MAX_WEIGHTS_BYTES = 64 * 1024 * 1024  # checked before parsing (serialization has its own cap)
 MAX_ROWS = 4096  # rows per transition message accepted before parsing
+MAX_JSON_CHARS = 65536  # characters of a JSON string message accepted before parsing
 
 
 class LayoutError(ValueError):
@@ -163,7 +164,7 @@ def json_message(fields: dict) -> String:
     return String(data=json.dumps(fields, sort_keys=True))
 
 
-def json_from_message(msg: String, cap: int = 65536) -> dict:
+def json_from_message(msg: String, cap: int = MAX_JSON_CHARS) -> dict:
     """Parse a JSON String message into a dict; raise ValueError if it is not one."""
     if len(msg.data) > cap:
         raise ValueError(f'{len(msg.data)} characters, above the cap of {cap}')

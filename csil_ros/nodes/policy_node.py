@@ -17,8 +17,18 @@ Weights arrive latched on /csil/policy_weights and are parsed on their own threa
 path only swaps a reference at the safe point (``swap_at``). Bytes that do not parse, another
 architecture, NaN/inf, or a version not newer than the active one are refused and counted; the
 last good policy stays. Until the first weights arrive no command is sent. Collection episodes
-sample the policy, evaluation episodes use its mode tanh(loc). An observation with NaN/inf, or
-one that does not fit the contract, gets no command (the robot holds its last command).
+sample the policy, evaluation episodes use its mode tanh(loc).
+
+No command is ever computed from a bad observation (NaN/inf, or not fitting the contract) or a
+stale one: the robot gets the safe behaviour instead (``safe_behaviour``: hold, fixed, silent;
+csil_ros/nodes/safety.py), /diagnostics warns, and the transition of the action before is
+dropped. Stale, timer trigger: the newest observation is older than
+``stale_observation_timeout_s``; the safe behaviour then goes out at every tick. Stale,
+observation trigger: the node answered the newest observation and no new one came for that
+long; this node sends one command per observation, never one on its own (a lockstep robot
+steps once per command: an extra command would shift every later one by a step), so it
+reports the spell (ERROR) and answers the first observation after it with the safe behaviour.
+Commands are clamped to the contract's bounds and, with ``max_command_change``, rate-limited.
 
 Every executed transition goes to /csil/transitions (csil_ros/nodes/episodes.py has the
 bookkeeping), every recorded episode to policy/episodes, and /diagnostics reports rates,
@@ -28,7 +38,6 @@ latencies and counts about once a second.
 import argparse
 from collections import Counter
 import functools
-import importlib
 import json
 import queue
 import sys
@@ -36,17 +45,19 @@ import threading
 import time
 
 from csil_ros.contract import compile_contract, ContractError, load_contract
-from csil_ros.contract.schema import MessageFeature
 from csil_ros.core.serialization import policy_from_bytes, policy_info, PolicyFormatError
 from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
                                      EvaluationSchedule, StampedObservations)
 from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
                                      DIAGNOSTICS_TOPIC, EPISODES_TOPIC, json_from_message,
                                      json_message, LATCHED_QOS, LayoutError,
-                                     LEARNER_STATUS_TOPIC, rows_message, STATUS_QOS, STREAM_QOS,
-                                     TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
+                                     LEARNER_STATUS_TOPIC, MAX_JSON_CHARS, rows_message,
+                                     STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
 from csil_ros.nodes.parameters import declare, help_text
 from csil_ros.nodes.paths import config_file
+from csil_ros.nodes.policy_contract import check_contract, command_label, message_class, relative
+from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
+from csil_ros.nodes.safety import CommandGuard
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import rclpy
@@ -58,72 +69,7 @@ from sim_bridge.messages import command_message, QOS, stamp_ns
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-TRIGGERS = ('observation', 'timer')
-SWAP_POINTS = ('tick', 'episode_end')
 WARN_THROTTLE_S = 5.0  # at most one warning of a kind this often
-# name -> (default, description with unit, (low, high) or None, read-only)
-PARAMETERS = {
-    'contract': ('push', "interface contract: a name in config/contracts ('push') or a path to "
-                 'a .yaml file', None, True),
-    'robot_id': (0, "robot number: the 'robot' column of its transitions and its episode "
-                 'reports', (0, 1_000_000), True),
-    'trigger': ('observation', "'observation': act on each new observation, once every "
-                'observation topic delivered its message with that header stamp (lockstep); '
-                "'timer': act at control_rate_hz on the newest observation (a robot that runs "
-                'on its own)', None, True),
-    'control_rate_hz': (0.0, "Hz, timer trigger: tick rate; 0 = the contract's control_rate_hz",
-                        (0.0, 1000.0), True),
-    'swap_at': ('tick', "when received weights replace the active ones: 'tick' (before the "
-                "next action) or 'episode_end' (before an episode's first action); an "
-                'evaluation episode keeps one version throughout', None, True),
-    'eval_every_steps': (0, 'collected environment steps between evaluation blocks (the first '
-                         'block runs at the start: the BC level); collection stops exactly at '
-                         'each block; 0 = no evaluation', (0, 2**31 - 1), True),
-    'eval_episodes': (10, 'episodes per evaluation block (deterministic: the mode of the '
-                      'policy); 0 = no evaluation', (0, 100_000), True),
-    'max_env_steps': (0, 'collected environment steps after which collection stops, the final '
-                      'evaluation block runs and no more commands are sent; 0 = no limit',
-                      (0, 2**31 - 1), True),
-    'pace_to_learner': (False, 'send no command (a lockstep bridge then waits too) while the '
-                        'collected step count is >= accept_until / pace_robots of '
-                        '/csil/learner/status (0 until a status arrives); evaluation episodes '
-                        'are never paced; false on a real robot', None, True),
-    'pace_robots': (1, 'number of robots sharing the learner, for pace_to_learner',
-                    (1, 10_000), True),
-    'seed': (0, 'seed of the sampling of collection actions', (0, 2**31 - 1), True),
-    'torch_threads': (1, 'torch threads for inference', (1, 256), True),
-    'stale_observation_timeout_s': (0.5, 's, timer trigger: an observation older than this gets '
-                                    'no command (counted); any trigger: /diagnostics warns when '
-                                    'no observation arrived for this long', (0.001, 3600.0),
-                                    True),
-    'diagnostics_period_s': (1.0, 's, period of the /diagnostics status', (0.1, 60.0), True),
-}
-
-
-def message_class(msgtype: str):
-    """Return the rclpy class of 'pkg/msg/Type'."""
-    package, _, name = msgtype.split('/')
-    return getattr(importlib.import_module(f'{package}.msg'), name)
-
-
-def relative(topic: str) -> str:
-    """Return a contract topic ('/joint_states') as a name in the node's namespace."""
-    return topic.lstrip('/')
-
-
-def command_label(contract) -> str:
-    """
-    Return the layout label of the command: the commanded joints, separated by commas.
-
-    The action's own joints when the contract names them, else those of the first observation
-    feature that reads one joint per action value; '' (an unlabelled command) if none does.
-    """
-    if contract.action.joints:
-        return ','.join(contract.action.joints)
-    for feature in contract.observation:
-        if isinstance(feature, MessageFeature) and len(feature.joints) == contract.bounds.dim:
-            return ','.join(feature.joints)
-    return ''
 
 
 def _percentiles(samples):
@@ -148,8 +94,10 @@ class PolicyNode(Node):
         self.compiled = compile_contract(contract)
         self.bounds = contract.bounds
         self.obs_dim, self.action_dim = self.compiled.size, contract.bounds.dim
-        self._check_contract(contract)
+        check_contract(contract, self.compiled)
         self.label = command_label(contract)
+        self.guard = CommandGuard(contract.bounds, p['safe_behaviour'], p['safe_command'],
+                                  p['max_command_change'])
         self.assembler = StampedObservations(self.compiled)
         self.tracker = EpisodeTracker(
             p['robot_id'], EvaluationSchedule(p['eval_every_steps'], p['eval_episodes'],
@@ -170,10 +118,15 @@ class PolicyNode(Node):
         self._observation = None  # the newest observation vector
         self._observed_at = None  # time.monotonic() when it was complete
         self._waited = False  # the newest observation was held back (pacing) before its command
+        self._bad = False  # timer trigger: the newest observation is bad, not yet answered
+        self._stale = False  # in a stale spell (module docstring)
+        self._done = False  # max_env_steps and the final evaluation are done: no more commands
+        self._timer_at = time.monotonic()  # the tick or stale watch timer's latest call
         self.counts = Counter()  # commands, refused observations and events, missed ticks, ...
         self._inference, self._latency = [], []  # seconds, since the last /diagnostics
         self._report_at = (time.monotonic(), 0)  # time and command count of the last report
         self._resyncs = 0
+        self._refused_before = 0  # bad observations and actions at the last /diagnostics
 
         # Events first: of the messages ready at one wait, the executor takes them in the
         # order the subscriptions were made, and an end event is due before the next
@@ -199,6 +152,8 @@ class PolicyNode(Node):
         self.rate = p['control_rate_hz'] or contract.control_rate_hz
         if p['trigger'] == 'timer':
             self.create_timer(1.0 / self.rate, self._on_tick)
+        else:
+            self.create_timer(min(0.1, p['stale_observation_timeout_s'] / 2), self._watch)
         self.create_timer(p['diagnostics_period_s'], self._report)
         self._parser.start()
         self.get_logger().info(
@@ -208,23 +163,6 @@ class PolicyNode(Node):
             f'{p["robot_id"]}, {p["trigger"]} trigger'
             + (f' at {self.rate:g} Hz' if p['trigger'] == 'timer' else '')
             + '; waiting for weights')
-
-    def _check_contract(self, contract):
-        """Refuse contracts this node cannot serve, before anything is subscribed."""
-        if contract.episodes.mode != 'event':
-            raise ValueError(f'contract {contract.name}: the policy node follows episode events '
-                             f'(episodes.mode: event), not {contract.episodes.mode!r}')
-        if contract.action.msgtype != 'std_msgs/msg/Float64MultiArray':
-            raise ValueError(f'contract {contract.name}: the policy node commands '
-                             f'std_msgs/msg/Float64MultiArray, not {contract.action.msgtype}')
-        probe = np.arange(1.0, self.action_dim + 1.0)
-        if not np.array_equal(self.compiled.action(command_message(probe, '')), probe):
-            raise ValueError(f'contract {contract.name}: the action must be the command '
-                             f'values in order ({contract.action.fields})')
-        for topic, vectorizer in self.compiled.observation_topics.items():
-            if not hasattr(message_class(vectorizer.msgtype)(), 'header'):
-                raise ValueError(f'contract {contract.name}: {topic} ({vectorizer.msgtype}) has '
-                                 'no header stamp to match the topics of one step by')
 
     def _warn(self, text):
         self.get_logger().warning(text, throttle_duration_sec=WARN_THROTTLE_S)
@@ -236,11 +174,19 @@ class PolicyNode(Node):
         _, observation, reason = result
         self._observation, self._observed_at = observation, time.monotonic()
         self._waited = False
-        if observation is None:  # issue 7 adds safe behaviours here; for now: hold
-            self.counts['refused_observations'] += 1
-            self._warn(f'no command for an observation ({self.counts["refused_observations"]} '
-                       f'so far): {reason}')
         self.tracker.observation(observation)
+        timer = self.p['trigger'] == 'timer'
+        self._bad = timer and observation is None  # answered at the next tick
+        if observation is None:
+            self.counts['refused_observations'] += 1
+            self._warn(f'no command computed from an observation '
+                       f'({self.counts["refused_observations"]} so far; safe behaviour '
+                       f'{self.guard.behaviour}): {reason}')
+            if not timer and self._controlling():
+                self._fallback()
+        elif self._stale and not timer:
+            self._fallback()  # the first observation after a stale spell
+        self._stale = self._stale and timer
         self._act_on_observation()  # before the transitions go out: they are not urgent
         self._flush()
 
@@ -249,20 +195,71 @@ class PolicyNode(Node):
         if self.p['trigger'] == 'observation':
             self._act()
 
+    def _controlling(self) -> bool:
+        """Return whether the node commands the robot now (it has weights, is not done)."""
+        return self.policy is not None and not self._done
+
+    def _stale_spell(self):
+        if not self._stale:
+            self.counts['stale_spells'] += 1
+            self.get_logger().error(
+                f'no new observation for {self.p["stale_observation_timeout_s"]:g} s (stale '
+                f'spell {self.counts["stale_spells"]}; safe behaviour {self.guard.behaviour})')
+        self._stale = True
+
     def _on_tick(self):
-        decision = self.tracker.decision()
-        fresh = decision is not None and (time.monotonic() - self._observed_at
-                                          <= self.p['stale_observation_timeout_s'])
-        if not fresh:
-            if self.policy is not None:
-                self.counts['missed_ticks'] += 1  # no new usable observation since the last
+        if self._done or self._observed_at is None:
             return
-        self._act()
+        stale = self._is_stale()
+        if self.policy is None:  # the first weights become active at an action
+            if not (stale or self._bad):
+                self._act()
+            return
+        if stale:
+            self._stale_spell()
+            self.counts['stale_ticks'] += 1
+            self._fallback()
+            return
+        self._stale = False
+        if self._bad:
+            self._bad = False
+            self._fallback()
+        elif self.tracker.decision() is None:
+            self.counts['missed_ticks'] += 1  # no new usable observation since the last
+        else:
+            self._act()
+
+    def _is_stale(self) -> bool:
+        """Return whether the newest observation is older than the timeout (timers only)."""
+        now, timeout = time.monotonic(), self.p['stale_observation_timeout_s']
+        stalled = now - self._timer_at > timeout
+        self._timer_at = now
+        # A timer this late means this process itself stalled: observations may be waiting
+        # in its queue, so they are taken before anything is called stale.
+        return not stalled and now - self._observed_at > timeout
+
+    def _watch(self):
+        """Observation trigger: notice a stale spell (module docstring)."""
+        if (self._stale or not self._controlling() or self._observed_at is None
+                or self.tracker.decision() is not None):  # none yet, or not answered yet
+            self._timer_at = time.monotonic()
+            return
+        if self._is_stale():
+            self._stale_spell()
+
+    def _fallback(self):
+        """Send the safe behaviour's command (if any) instead of one computed by the policy."""
+        command = self.guard.fallback()
+        if command is not None:
+            self._command.publish(command_message(command, self.label))
+        self.tracker.interrupt()
+        self._flush()
 
     def _act(self):
         """Compute and send the command for the newest observation, if it is due."""
         decision = self.tracker.decision()
         if decision is None or decision.mode == DONE:
+            self._done = self._done or decision is not None
             return
         if (self.p['pace_to_learner'] and decision.mode == COLLECT and decision.record
                 and self.tracker.collected >= self._accept_until / self.p['pace_robots']):
@@ -277,12 +274,18 @@ class PolicyNode(Node):
             action = (distribution.mode() if decision.mode == EVALUATE
                       else distribution.rsample(self.generator))[0].numpy()
         computed = time.perf_counter()
-        self._command.publish(command_message(self.bounds.from_unit(action), self.label))
+        physical, executed = self.guard.command(action)
+        if physical is None:
+            self._warn(f'the policy computed a non-finite action {action.tolist()} '
+                       f'(weights v{self.version}); safe behaviour {self.guard.behaviour}')
+            self._fallback()
+            return
+        self._command.publish(command_message(physical, self.label))
         self._inference.append(computed - start)
         if not self._waited:
             self._latency.append(time.monotonic() - self._observed_at)
         self.counts['commands'] += 1
-        self.tracker.acted(decision, action, self.version)
+        self.tracker.acted(decision, executed, self.version)
         self._flush()
 
     def _swap(self, decision):
@@ -351,6 +354,8 @@ class PolicyNode(Node):
         spec = self._episodes_spec
         try:
             text = getattr(msg, spec.field) if spec.field else msg
+            if len(text) > MAX_JSON_CHARS:
+                raise ValueError(f'{len(text)} characters, above the cap of {MAX_JSON_CHARS}')
             fields = json.loads(text)
             kind = fields[spec.event_key]
             number = int(fields['episode'])
@@ -404,7 +409,8 @@ class PolicyNode(Node):
         silent = now - self._observed_at if self._observed_at is not None else None
         decision = tracker.decision()
         waiting = bool(decision and self._waited)
-        done = bool(decision and decision.mode == DONE)
+        done = self._done
+        guard = self.guard.counts
         values = {
             'robot': self.p['robot_id'], 'trigger': self.p['trigger'],
             'achieved_rate_hz': f'{rate:.1f}', 'commands': commands,
@@ -414,6 +420,12 @@ class PolicyNode(Node):
             'weights_version': self.version, 'weights_refused': refused,
             'last_weights_refusal': refusal,
             'refused_observations': self.counts['refused_observations'],
+            'safe_behaviour': self.guard.behaviour, 'safe_commands': guard['safe_commands'],
+            'stale': self._stale, 'stale_spells': self.counts['stale_spells'],
+            'stale_ticks': self.counts['stale_ticks'],
+            'clamped_commands': guard['clamped'], 'rate_limited_commands': guard['rate_limited'],
+            'non_finite_actions': guard['non_finite_actions'],
+            'interrupted_transitions': tracker.counts['dropped_interrupted'],
             'republished_messages': assembler.counts['republished'],
             'stale_messages': assembler.counts['stale'],
             'missed_ticks': self.counts['missed_ticks'],
@@ -428,15 +440,25 @@ class PolicyNode(Node):
             'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
             'done': done}
         trouble = []
+        if self._stale:
+            trouble.append(f'stale: no new observation for {silent:.1f} s, safe behaviour '
+                           f'{self.guard.behaviour}')
+        bad = self.counts['refused_observations'] + guard['non_finite_actions']
+        if bad > self._refused_before:
+            trouble.append(f'{bad - self._refused_before} bad observations or actions '
+                           f'answered with the safe behaviour ({self.guard.behaviour})')
+        self._refused_before = bad
         if self.policy is None:
             trouble.append('no weights yet')
         if silent is None:
             trouble.append('no observation yet')
-        elif silent > self.p['stale_observation_timeout_s'] and not (waiting or done):
+        elif (silent > self.p['stale_observation_timeout_s'] and not self._stale
+              and not (waiting or done)):
             trouble.append(f'no observation for {silent:.1f} s')
         if not tracker.anchored:
             trouble.append('not recording: waiting for an episode start')
-        level = DiagnosticStatus.WARN if trouble else DiagnosticStatus.OK
+        level = (DiagnosticStatus.ERROR if self._stale
+                 else DiagnosticStatus.WARN if trouble else DiagnosticStatus.OK)
         self._diagnostics.publish(diagnostics_message(
             self.get_clock().now().nanoseconds, f'{self.get_name()}: robot {self.p["robot_id"]}',
             level, '; '.join(trouble) or f'{rate:.1f} commands/s, weights v{self.version}',
