@@ -25,7 +25,7 @@ from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.core.spaces import ActionBounds
 from csil_ros.nodes.episodes import EpisodeTracker, EvaluationSchedule
-from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, WEIGHTS_TOPIC
+from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, MAX_JSON_CHARS, WEIGHTS_TOPIC
 from csil_ros.nodes.safety import CommandGuard
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped
@@ -311,6 +311,17 @@ def test_pickle_inf_and_nan_weights_are_refused_and_the_policy_stays(robots, tmp
             assert values['weights_version'] == '1'
     assert robots.answer('/hold')[1] == LABEL
     assert not marker.exists()
+
+
+def test_an_oversized_episode_event_is_refused_before_parsing(robots):
+    ns = '/hold'
+    _, before = robots.status(ns)
+    huge = json.dumps({'event': 'start', 'episode': 0, 'pad': 'x' * MAX_JSON_CHARS})
+    robots.publishers[ns]['event'].publish(String(data=huge))
+    robots.status(ns, lambda level, v: int(v['refused_events']) == int(
+        before['refused_events']) + 1)
+    robots.wake(ns)
+    robots.answer(ns)
 
 
 def test_a_safe_command_outside_the_bounds_stops_the_node_at_start(tmp_path):
