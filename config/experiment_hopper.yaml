@@ -143,9 +143,9 @@ learner:
     # Default: auto. Read-only.
     variance_precision: auto
     policy:
-      # 'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline flow) or
-      # 'flow_mlp'; forced to 'mlp' by method csil_mlp; must match pretrained_policy. Default:
-      # hetstat. Read-only.
+      # 'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline flow), 'flow_mlp',
+      # 'flow_matching' (stationary velocity) or 'flow_matching_mlp'; forced to 'mlp' by method
+      # csil_mlp; must match pretrained_policy. Default: hetstat. Read-only.
       kind: hetstat
       # widths of the policy torso layers, units (ELU after each). Default: [256, 256]. Read-only.
       hidden_sizes: [256, 256]
@@ -173,6 +173,9 @@ learner:
       flow_layers: 5
       # bins of each spline of the flow policies, bins. Range 2 .. 1024. Default: 8. Read-only.
       flow_bins: 8
+      # Euler steps of the flow-matching ODE for samples and likelihoods, steps. Range 1 .. 1024.
+      # Default: 8. Read-only.
+      flow_matching_steps: 8
     critic:
       # width of both critic hidden layers, units. Range 1 .. 65536. Default: 256. Read-only.
       hidden_size: 256

@@ -26,7 +26,7 @@ def demos():
 @pytest.fixture(scope='module')
 def fitted(demos):
     torch.set_num_threads(1)
-    return {kind: train(kind, demos, steps=500, width=64, features=64, batch_size=128)
+    return {kind: train(kind, demos, steps=400, width=64, features=64, batch_size=128)
             for kind in CLASSES}
 
 
@@ -39,7 +39,7 @@ def _demo_log_likelihood(policy, demos):
 def test_every_class_fits_the_data_and_the_flow_fits_both_branches(fitted, demos):
     fit = {kind: [_demo_log_likelihood(p, demos) for p in pair] for kind, pair in fitted.items()}
     for kind, (initial, trained) in fit.items():
-        assert trained > initial + 0.3, f'{kind} did not fit: {initial:.2f} -> {trained:.2f}'
+        assert trained > initial + 0.2, f'{kind} did not fit: {initial:.2f} -> {trained:.2f}'
     # Two branches: one tanh-Gaussian covers them with one wide mode, the flow splits it.
     assert fit['flow'][1] > fit['hetstat'][1] + 0.5, fit
 

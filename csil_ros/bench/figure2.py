@@ -4,8 +4,9 @@
 Each policy class is fitted by BC to the same 1-D toy data: states uniform in [-1, 1], actions on
 two branches 0.5 sin(3 s) +- 0.3 (a bimodal demonstrator). Samples of the initial and the
 trained policy are drawn over a state range that extends well outside the data. The stationary
-classes (HetStat, stationary flow) fit the data and return to their prior away from it; the
-heteroscedastic MLP and the MLP-fed flow extrapolate and collapse towards the action limits.
+classes (HetStat, stationary spline flow, stationary flow matching) fit the data and return to
+their prior away from it; the heteroscedastic MLP and the MLP-fed flows extrapolate, most of
+them towards the action limits.
 The report gives, far from the data, the sample mean and spread and the KL divergence to the
 uniform prior of the coherent reward, the numbers test_figure2.py asserts.
 """
@@ -22,14 +23,17 @@ from csil_ros.core.spaces import uniform_prior_log_prob
 import numpy as np
 import torch
 
-# kind -> panel title, in the order of the figure
+# kind -> panel title; the figure has the heteroscedastic classes in its top row and their
+# stationary counterparts below
 CLASSES = {
     'mlp': 'heteroscedastic MLP',
-    'hetstat': 'HetStat (stationary)',
     'flow_mlp': 'spline flow (MLP features)',
+    'flow_matching_mlp': 'flow matching (MLP velocity)',
+    'hetstat': 'HetStat (stationary)',
     'flow': 'spline flow (stationary)',
+    'flow_matching': 'flow matching (stationary)',
 }
-STATIONARY = ('hetstat', 'flow')
+STATIONARY = ('hetstat', 'flow', 'flow_matching')
 DATA_RANGE = (-1.0, 1.0)
 
 
@@ -94,23 +98,27 @@ def figure(results: dict, demos, states: np.ndarray, path: str, per_state: int) 
     matplotlib.use('Agg')
     from matplotlib import pyplot
 
-    fig, axes = pyplot.subplots(1, len(results), figsize=(3.2 * len(results), 3.0),
-                                sharey=True, constrained_layout=True)
+    columns = min(3, len(results))
+    rows = -(-len(results) // columns)
+    fig, axes = pyplot.subplots(rows, columns, figsize=(3.3 * columns, 2.6 * rows), sharex=True,
+                                sharey=True, squeeze=False, constrained_layout=True)
     x = np.repeat(states, per_state)
-    for ax, (kind, (initial, trained)) in zip(np.atleast_1d(axes), results.items()):
+    for ax, (kind, (initial, trained)) in zip(axes.ravel(), results.items()):
         ax.axvspan(*DATA_RANGE, color='0.93', zorder=0)
-        ax.scatter(x, samples(initial, states, per_state).ravel(), s=1.0, color='tab:blue',
-                   alpha=0.25, linewidths=0, rasterized=True, label='initial')
-        ax.scatter(x, samples(trained, states, per_state, seed=1).ravel(), s=1.0,
-                   color='tab:orange', alpha=0.35, linewidths=0, rasterized=True,
-                   label='trained')
-        ax.scatter(demos.observation[:, 0], demos.action[:, 0], s=1.5, color='k',
+        ax.scatter(demos.observation[:, 0], demos.action[:, 0], s=0.8, color='0.35',
                    linewidths=0, label='data')
+        ax.scatter(x, samples(initial, states, per_state).ravel(), s=1.2, color='tab:blue',
+                   alpha=0.3, linewidths=0, rasterized=True, label='initial')
+        ax.scatter(x, samples(trained, states, per_state, seed=1).ravel(), s=1.2,
+                   color='tab:orange', alpha=0.5, linewidths=0, rasterized=True,
+                   label='trained')
         ax.set_title(CLASSES[kind], fontsize=9)
-        ax.set_xlabel('state')
         ax.set_ylim(-1.05, 1.05)
-    np.atleast_1d(axes)[0].set_ylabel('action')
-    np.atleast_1d(axes)[0].legend(loc='lower left', fontsize=7, markerscale=5, frameon=False)
+    for ax in axes[-1]:
+        ax.set_xlabel('state')
+    for ax in axes[:, 0]:
+        ax.set_ylabel('action')
+    axes[0, 0].legend(loc='lower left', fontsize=7, markerscale=5, frameon=False)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     pyplot.close(fig)

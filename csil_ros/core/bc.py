@@ -14,7 +14,8 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
     Train policy in place with Adam on its BC loss; return the last metrics.
 
     The loss is policy.bc_loss: the faithful loss for the Gaussian policies, the likelihood for
-    the flows. on_metrics(step, metrics) is called every log_every steps with float metrics.
+    the spline flows, the flow-matching regression for the flow-matching policies.
+    on_metrics(step, metrics) is called every log_every steps with float metrics.
     """
     steps = config.steps if steps is None else steps
     optimizer = adam(policy.parameters(), config.learning_rate)
@@ -29,7 +30,7 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
         optimizer.step()
         if step % log_every == 0 or step == steps - 1:
             last = {k: float(v) for k, v in metrics.items()}
-            bar.set_postfix(mse=f'{last["bc_mse"]:.4f}', nll=f'{last["bc_nll"]:.3f}')
+            bar.set_postfix({name: f'{value:.4f}' for name, value in last.items()})
             if on_metrics is not None:
                 on_metrics(step, last)
     return last

@@ -12,7 +12,7 @@ import math
 MIN_VAR = 1e-5
 MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
 
-POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp')
+POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
 STATIONARY_ACTIVATIONS = ('triangle', 'sin_cos', 'periodic_relu')
 METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
 
@@ -22,7 +22,8 @@ class PolicyConfig:
     """Architecture of a tanh-Gaussian policy (everything needed to rebuild it from weights)."""
 
     # 'hetstat' (stationary, CSIL), 'mlp' (SAC's heteroscedastic MLP), 'flow' (HetStat latent
-    # and stationary spline flows, seed B.1) or 'flow_mlp' (MLP latent and MLP-fed splines)
+    # and stationary spline flows, seed B.1), 'flow_mlp' (MLP latent and MLP-fed splines),
+    # 'flow_matching' (velocity from stationary features, seed B.2) or 'flow_matching_mlp'
     kind: str = 'hetstat'
     hidden_sizes: tuple = (256, 256)  # torso widths, ELU after each (sil/networks.py)
     bottleneck: int = 12  # HetStat torso output, ELU-activated too
@@ -34,6 +35,7 @@ class PolicyConfig:
     mlp_log_std_max: float = 0.0
     flow_layers: int = 5  # rational-quadratic spline layers on [-1, 1] after the tanh (seed B.1)
     flow_bins: int = 8  # spline bins per layer (the seed does not say; zuko's default)
+    flow_matching_steps: int = 8  # Euler steps of the flow-matching ODE (samples, likelihood)
 
     def __post_init__(self):
         """Validate the fields."""
@@ -51,6 +53,8 @@ class PolicyConfig:
             raise ValueError(f'prior_variance must be > 0, got {self.prior_variance}')
         if self.mlp_log_std_min >= self.mlp_log_std_max:
             raise ValueError('mlp_log_std_min must be < mlp_log_std_max')
+        if self.flow_matching_steps < 1:
+            raise ValueError(f'flow_matching_steps must be >= 1, got {self.flow_matching_steps}')
         if self.flow_layers < 1 or self.flow_bins < 2:
             raise ValueError(f'flow_layers must be >= 1 and flow_bins >= 2, got '
                              f'{self.flow_layers}, {self.flow_bins}')

@@ -12,6 +12,7 @@ import math
 from csil_ros.core import losses
 from csil_ros.core.config import MIN_VAR, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
+from csil_ros.core.flow_matching import flow_matching_loss, FlowMatchingDistribution
 from csil_ros.core.flows import likelihood_bc_loss, SplineFlow, SplineParameters
 from csil_ros.core.normalization import ObservationNormalizer
 import torch
@@ -99,7 +100,10 @@ class HetStatPolicy(nn.Module):
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Return the stationary features f(s) of size num_features."""
-        h = self.torso(self.normalizer(obs))
+        return self.periodic_features(self.torso(self.normalizer(obs)))
+
+    def periodic_features(self, h: torch.Tensor) -> torch.Tensor:
+        """Return the stationary features of a torso output h (bottleneck wide)."""
         wx = (h * torch.exp(self.log_lengthscales)) @ self.random_weights
         # Both phases in one activation call: half the elementwise passes.
         phases = torch.cat((wx + _QUARTER_PI, wx - _QUARTER_PI), dim=-1)
@@ -231,8 +235,73 @@ class FlowMLPPolicy(MLPPolicy):
         return likelihood_bc_loss(self(obs), action)
 
 
+class FlowMatchingPolicy(nn.Module):
+    """
+    Flow matching in the pre-tanh space (flow_matching.py): v(s, z, t) from an MLP on [s, z, t].
+
+    Stationary (kind 'flow_matching'): v = W_v f(s, z, t) with HetStat's periodic features of
+    the torso output and W_v zero-initialised, so v vanishes at initialisation and away from the
+    data and the policy returns to the tanh-Gaussian prior there (seed B.2). Kind
+    'flow_matching_mlp': a zero-initialised linear head on the plain torso, for contrast.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, config: PolicyConfig):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.config = obs_dim, action_dim, config
+        self.stationary = config.kind == 'flow_matching'
+        self.normalizer = ObservationNormalizer(obs_dim)
+        width, rest = config.hidden_sizes[0], tuple(config.hidden_sizes[1:])
+        # The first layer on [s, z, t] split in two: the state part once per state, the
+        # (z, t) part at every ODE step.
+        self.state_layer = nn.Linear(obs_dim, width)
+        self.latent_layer = nn.Linear(action_dim + 1, width, bias=False)
+        for layer in (self.state_layer, self.latent_layer):
+            nn.init.orthogonal_(layer.weight)
+        nn.init.zeros_(self.state_layer.bias)
+        if self.stationary:
+            self.torso = _mlp(width, rest + (config.bottleneck,))
+            self.log_lengthscales = nn.Parameter(
+                torch.full((config.bottleneck,), config.log_lengthscale_init))
+            self.random_weights = nn.Parameter(
+                torch.randn(config.bottleneck, config.num_features // 2))
+            self.velocity_weights = nn.Parameter(torch.zeros(config.num_features, action_dim))
+            self._activation = ACTIVATIONS[config.activation]
+            self._feature_norm = 1.0 / math.sqrt(config.num_features)
+        else:
+            self.torso = _mlp(width, rest)
+            self.velocity_layer = nn.Linear(config.hidden_sizes[-1], action_dim)
+            nn.init.zeros_(self.velocity_layer.weight)
+            nn.init.zeros_(self.velocity_layer.bias)
+        self._prior_std = math.sqrt(config.prior_variance)
+
+    periodic_features = HetStatPolicy.periodic_features
+
+    def velocity(self, context: torch.Tensor, z: torch.Tensor, t: torch.Tensor):
+        """Return dz/dt at pre-tanh actions z and times t (shape (..., 1)) given the context."""
+        h = self.torso(nn.functional.elu(context + self.latent_layer(torch.cat((z, t), -1))))
+        if self.stationary:
+            return self.periodic_features(h) @ self.velocity_weights
+        return self.velocity_layer(h)
+
+    def context(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the state part of the velocity network's first layer."""
+        return self.state_layer(self.normalizer(obs))
+
+    def forward(self, obs: torch.Tensor) -> FlowMatchingDistribution:
+        """Return the action distribution q(a|s)."""
+        trainable = any(p.requires_grad for p in self.parameters())
+        return FlowMatchingDistribution(self.velocity, self.context(obs), self.action_dim,
+                                        self.config.flow_matching_steps, self._prior_std,
+                                        trainable)
+
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+        """Return the conditional flow-matching loss (not the likelihood)."""
+        return flow_matching_loss(self.velocity, self.context(obs), action, self._prior_std)
+
+
 POLICY_CLASSES = {'hetstat': HetStatPolicy, 'mlp': MLPPolicy, 'flow': StationaryFlowPolicy,
-                  'flow_mlp': FlowMLPPolicy}
+                  'flow_mlp': FlowMLPPolicy, 'flow_matching': FlowMatchingPolicy,
+                  'flow_matching_mlp': FlowMatchingPolicy}
 
 
 def build_policy(obs_dim: int, action_dim: int, config: PolicyConfig) -> nn.Module:

@@ -27,7 +27,8 @@ UNIT_RATE = (0.0, 1.0)
 # dotted field -> (description with unit, (low, high) or None)
 FIELD_DOCS = {
     'policy.kind': ("'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline "
-                    "flow) or 'flow_mlp'; forced to 'mlp' by method csil_mlp; must match "
+                    "flow), 'flow_mlp', 'flow_matching' (stationary velocity) or "
+                    "'flow_matching_mlp'; forced to 'mlp' by method csil_mlp; must match "
                     'pretrained_policy', None),
     'policy.hidden_sizes': ('widths of the policy torso layers, units (ELU after each)', None),
     'policy.bottleneck': ('width of the HetStat torso output, units', (1, 65536)),
@@ -45,6 +46,8 @@ FIELD_DOCS = {
     'policy.flow_layers': ('rational-quadratic spline layers of the flow policies, layers',
                            (1, 64)),
     'policy.flow_bins': ('bins of each spline of the flow policies, bins', (2, 1024)),
+    'policy.flow_matching_steps': ('Euler steps of the flow-matching ODE for samples and '
+                                   'likelihoods, steps', (1, 1024)),
     'critic.hidden_size': ('width of both critic hidden layers, units', (1, 65536)),
     'critic.num_critics': ('critics reduced with min (1 as the reference, 2 = twin)', (1, 16)),
     'bc.steps': ('behavioural cloning Adam steps, steps (0 keeps the untrained policy)',
