@@ -94,6 +94,19 @@ def test_samples_and_likelihoods_are_differentiable(kind):
     assert grads[head].grad.abs().sum() > 0 and set(metrics) == {'bc_flow_matching'}
 
 
+def test_a_sample_drawn_without_gradients_gets_the_log_prob_of_its_own_path():
+    policy = _perturb(_policy('flow_matching_mlp'), std=1.0)
+    obs = torch.randn(16, OBS_DIM)
+    with torch.no_grad():
+        acting = policy(obs)
+        action = acting.rsample(torch.Generator().manual_seed(4))
+        lazy = acting.log_prob(action)
+    training = policy(obs)
+    same = training.rsample(torch.Generator().manual_seed(4))
+    assert torch.equal(action, same.detach())
+    assert torch.allclose(lazy, training.log_prob(same).detach(), atol=1e-6)
+
+
 @pytest.mark.parametrize('kind', KINDS)
 def test_policy_bytes_round_trip(kind):
     policy = _perturb(_policy(kind, flow_matching_steps=3))

@@ -22,7 +22,7 @@ import torch
 DEFAULT_OBS_DIM, DEFAULT_ACTION_DIM = 16, 3  # the 'push' task (sim_bridge/tasks/push.py)
 
 
-def _learner(method, obs_dim, action_dim, policy_kind, threads, seed=0):
+def _learner(method, obs_dim, action_dim, policy_kind, threads, seed=0, ode_steps=8):
     rng = np.random.default_rng(seed)
     demos = transitions_from_episodes([
         {'observations': rng.normal(size=(101, obs_dim)),
@@ -31,8 +31,9 @@ def _learner(method, obs_dim, action_dim, policy_kind, threads, seed=0):
     replay = ReplayConfig(min_online_transitions=1)
     if method == 'sac':
         replay = ReplayConfig(online_batch_size=512, demo_batch_size=0, min_online_transitions=1)
-    config = LearnerConfig(method=method, policy=PolicyConfig(kind=policy_kind), replay=replay,
-                           seed=seed, torch_threads=threads)
+    policy = PolicyConfig(kind=policy_kind, flow_matching_steps=ode_steps)
+    config = LearnerConfig(method=method, policy=policy, replay=replay, seed=seed,
+                           torch_threads=threads)
     learner = Learner(obs_dim, action_dim, config, demos if method != 'sac' else None)
     learner.start_finetuning()
     count = 20_000
@@ -52,12 +53,13 @@ def _rate(learner, seconds):
     return count / (time.perf_counter() - start)
 
 
-def run(seconds: float, obs_dim: int, action_dim: int, policy: str, threads: int) -> dict:
+def run(seconds: float, obs_dim: int, action_dim: int, policy: str, threads: int,
+        ode_steps: int = PolicyConfig.flow_matching_steps) -> dict:
     """Measure and return the report."""
     if threads:
         torch.set_num_threads(threads)
     method = 'csil_mlp' if policy == 'mlp' else 'csil'
-    csil = _learner(method, obs_dim, action_dim, policy, threads)
+    csil = _learner(method, obs_dim, action_dim, policy, threads, ode_steps=ode_steps)
     sac = _learner('sac', obs_dim, action_dim, 'mlp', threads)
     csil_flops = count_flops(csil.update)
     sac_flops = count_flops(sac.update)
@@ -72,7 +74,8 @@ def run(seconds: float, obs_dim: int, action_dim: int, policy: str, threads: int
         'csil_achieved_gflops': round(csil_flops * csil_rate / 1e9, 2),
         'matmul_gflops': round(roofline, 2),
         'roofline_fraction': round(csil_flops * csil_rate / 1e9 / roofline, 3),
-        'policy': policy, 'obs_dim': obs_dim, 'action_dim': action_dim,
+        'policy': policy, 'flow_matching_steps': ode_steps, 'obs_dim': obs_dim,
+        'action_dim': action_dim,
         'batch': '256 demo + 256 online', 'threads': torch.get_num_threads(),
         'seconds_per_case': seconds, 'torch': torch.__version__,
     }
@@ -87,10 +90,14 @@ def main(argv=None) -> int:
     parser.add_argument('--action-dim', type=int, default=DEFAULT_ACTION_DIM)
     parser.add_argument('--policy', choices=POLICY_KINDS, default='hetstat',
                         help='policy class of the CSIL learner (SAC keeps the MLP)')
+    parser.add_argument('--flow-matching-steps', type=int,
+                        default=PolicyConfig.flow_matching_steps,
+                        help='Euler steps of the flow-matching policies (cost is linear in it)')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--json', action='store_true', help='JSON object as the last line')
     args = parser.parse_args(argv)
-    report = run(args.seconds, args.obs_dim, args.action_dim, args.policy, args.threads)
+    report = run(args.seconds, args.obs_dim, args.action_dim, args.policy, args.threads,
+                 args.flow_matching_steps)
     print(f'CSIL ({args.policy}) update: {report["csil_updates_per_s"]:.1f}/s, '
           f'{report["csil_gflop_per_update"]:.3f} GFLOP each -> '
           f'{report["csil_achieved_gflops"]:.1f} GFLOP/s')

@@ -41,7 +41,7 @@ class FlowMatchingDistribution:
         self.velocity, self.context = velocity, context
         self.action_dim, self.steps, self.prior_std = action_dim, steps, prior_std
         self.trainable = trainable
-        self._last_sample = None  # (sample, log-prob) of the last rsample, as SplineFlow
+        self._last_sample = None  # (sample, log-prob or None, z_0) of the last rsample
 
     def __getitem__(self, index) -> 'FlowMatchingDistribution':
         """Return the distribution of the indexed batch rows."""
@@ -77,7 +77,11 @@ class FlowMatchingDistribution:
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
         """Return log q(a|s) by integrating z and the divergence from t = 1 back to 0."""
         if self._last_sample is not None and action is self._last_sample[0]:
-            return self._last_sample[1]
+            sample, log_prob, z0 = self._last_sample
+            if log_prob is None:
+                log_prob = self._integrate(z0, with_log_prob=True)[1]
+                self._last_sample = (sample, log_prob, z0)
+            return log_prob
         t = LOG_PROB_THRESHOLD
         z = torch.atanh(action.clamp(-t, t))
         graph = self._needs_graph(z)
@@ -107,12 +111,19 @@ class FlowMatchingDistribution:
         return action, log_prob
 
     def rsample(self, generator: torch.Generator = None) -> torch.Tensor:
-        """Draw a reparameterised sample tanh(z_1), z_0 = prior_std * eps."""
+        """
+        Draw a reparameterised sample tanh(z_1), z_0 = prior_std * eps.
+
+        With gradients on (the actor update) the divergence is integrated alongside, for the
+        log-prob the update asks for next; without (acting, target values) only the sample,
+        and a later log_prob of it integrates the same path again from z_0.
+        """
         shape = (*self.context.shape[:-1], self.action_dim)
         eps = torch.randn(shape, generator=generator, device=self.context.device,
                           dtype=self.context.dtype)
-        action, log_prob = self._integrate(self.prior_std * eps, with_log_prob=True)
-        self._last_sample = (action, log_prob)
+        z0 = self.prior_std * eps
+        action, log_prob = self._integrate(z0, with_log_prob=torch.is_grad_enabled())
+        self._last_sample = (action, log_prob, z0)
         return action
 
     def mode(self) -> torch.Tensor:
