@@ -18,6 +18,10 @@ experiment:
     run_dir: ''
     # s, wall-clock limit of the whole run. Default: 3600.0. Read-only.
     timeout_s: 14400.0
+    # s: end the run after this long even before max_env_steps (a soak): the bridges are stopped
+    # first, the counts settle, and the run ends complete with the evaluations reached; 0 = run to
+    # max_env_steps. Default: 0.0. Read-only.
+    wall_budget_s: 0.0
     # s until the first weights must be active (BC pretraining included). Default: 600.0.
     # Read-only.
     startup_timeout_s: 1800.0

@@ -18,7 +18,8 @@ import sys
 
 from csil_ros.experiment.config_files import check_parameters
 from csil_ros.experiment.runner import (default_run_dir, Experiment, ExperimentError,
-                                        ExperimentSettings, load_parameter_file)
+                                        ExperimentInterrupted, ExperimentSettings,
+                                        load_parameter_file)
 from csil_ros.nodes.paths import config_file
 
 
@@ -89,12 +90,19 @@ def main(argv=None) -> int:
     print(f'experiment {path} -> {run_dir} (ROS_DOMAIN_ID {experiment.domain_id})', flush=True)
     try:
         summary = experiment.run()
+    except ExperimentInterrupted as err:
+        print(f'csil-ros experiment: {err}\nrun folder (partial): {run_dir}', file=sys.stderr)
+        return 130  # the shell's code for a run ended by SIGINT
     except ExperimentError as err:
         print(f'csil-ros experiment: {err}\nrun folder (partial): {run_dir}', file=sys.stderr)
         return 1
     key = 'eval_success_rate' if summary['success_task'] else 'eval_return_mean'
     what = 'success' if summary['success_task'] else 'return'
     bc, final = summary['bc'], summary['final']
+    if bc is None:  # a wall budget can end a run before its first evaluation block
+        print(f'no evaluation block finished within the wall budget\n'
+              f'wall {summary["wall_s"]:.0f} s; run folder: {run_dir}')
+        return 0
     print(f'BC policy: evaluation {what} {bc[key]:.2f} ({bc["episodes"]} episodes)\n'
           f'{summary["method"]} after {final["env_steps"]} environment steps and '
           f'{final["updates"]} updates: evaluation {what} {final[key]:.2f}\n'

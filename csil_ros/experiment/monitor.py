@@ -8,11 +8,15 @@ Evaluation episodes are grouped into blocks per robot by the collected-step coun
 from collections import defaultdict
 from dataclasses import dataclass, field
 
-from csil_ros.nodes.messages import (EPISODES_TOPIC, json_from_message, LEARNER_STATUS_TOPIC,
+from csil_ros.nodes.messages import (DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, EPISODES_TOPIC,
+                                     json_from_message, LEARNER_STATUS_TOPIC,
                                      REPLAY_STATUS_TOPIC, STATUS_QOS)
+from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import String
+
+POLICY_STATUS = 'policy: robot '  # the policy nodes' /diagnostics status names start so
 
 
 @dataclass
@@ -49,11 +53,14 @@ class ExperimentMonitor(Node):
         self.episodes = defaultdict(int)  # robot -> finished collection episodes
         self.blocks = {}  # env_steps -> EvaluationBlock
         self.bad_reports = 0
+        self.published = {}  # robot (str) -> transitions its policy node published (diagnostics)
         for namespace in namespaces:
             topic = f'{namespace}/{EPISODES_TOPIC}' if namespace else EPISODES_TOPIC
             self.create_subscription(String, topic, self._on_episode, STATUS_QOS)
         self.create_subscription(String, LEARNER_STATUS_TOPIC, self._on_learner, STATUS_QOS)
         self.create_subscription(String, REPLAY_STATUS_TOPIC, self._on_replay, STATUS_QOS)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                 DIAGNOSTICS_QOS)
 
     def _parse(self, msg):
         try:
@@ -67,6 +74,25 @@ class ExperimentMonitor(Node):
 
     def _on_replay(self, msg):
         self.replay_status = self._parse(msg) or self.replay_status
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.name.startswith(POLICY_STATUS):
+                values = {kv.key: kv.value for kv in status.values}
+                if values.get('transitions', '').isdigit():
+                    self.published[status.name[len(POLICY_STATUS):]] = int(values['transitions'])
+
+    def lost(self) -> dict:
+        """
+        Return {robot: transitions published - stored} (exact once the robots stopped).
+
+        None before a replay status arrived.
+        """
+        stored = self.replay_status.get('per_robot')
+        if not isinstance(stored, dict):
+            return None
+        return {robot: count - int(stored.get(robot, 0))
+                for robot, count in sorted(self.published.items())}
 
     def _on_episode(self, msg):
         report = self._parse(msg)

@@ -19,12 +19,16 @@ LOG_TAIL_LINES = 15  # lines of a dead node's log repeated in the runner's error
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _die_with_parent():
-    """Ask Linux to SIGTERM the child when the runner dies, even by SIGKILL (no orphans)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):  # not Linux: the runner's own shutdown still stops them
-        pass
+def _die_with(parent: int):
+    """Return a preexec_fn: SIGTERM the child when `parent` dies, even by SIGKILL (no orphans)."""
+    def arm():
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except (OSError, AttributeError):  # not Linux: the runner's own shutdown stops them
+            return
+        if os.getppid() != parent:  # the runner died between fork and prctl: nobody will tell
+            os.kill(os.getpid(), signal.SIGTERM)
+    return arm
 
 
 @dataclass
@@ -47,11 +51,21 @@ class NodeProcess:
         command = [sys.executable, '-u', '-m', spec.module, '--ros-args', *spec.ros_args]
         self.process = subprocess.Popen(
             command, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
+            stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with(os.getpid()))
 
     def poll(self):
         """Return the exit code, or None while running."""
         return self.process.poll()
+
+    def exit_text(self) -> str:
+        """Say how the process ended: 'exited with code 1' or 'was killed by SIGKILL'."""
+        code = self.process.poll()
+        if code is not None and code < 0:
+            try:
+                return f'was killed by {signal.Signals(-code).name}'
+            except ValueError:
+                return f'was killed by signal {-code}'
+        return f'exited with code {code}'
 
     def tail(self, lines: int = LOG_TAIL_LINES) -> str:
         """Return the last lines of the node's log."""
@@ -86,6 +100,7 @@ class ProcessGroup:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = {**os.environ, **ros_env, 'PYTHONUNBUFFERED': '1'}
         self.processes = []
+        self.stopped = set()  # names stopped on purpose before the end (not failures)
 
     def start(self, spec: NodeSpec) -> NodeProcess:
         """Start one node."""
@@ -94,8 +109,18 @@ class ProcessGroup:
         return process
 
     def dead(self):
-        """Return the processes that exited (any exit before stop() is a failure)."""
-        return [p for p in self.processes if p.poll() is not None]
+        """Return the processes that exited, except those stop_early stopped (failures)."""
+        return [p for p in self.processes
+                if p.poll() is not None and p.spec.name not in self.stopped]
+
+    def stop_early(self, names, timeout: float) -> dict:
+        """SIGINT the named processes and wait (kill after `timeout`); the rest keep running."""
+        chosen = [p for p in self.processes if p.spec.name in names]
+        self.stopped.update(p.spec.name for p in chosen)
+        for process in chosen:
+            process.interrupt()
+        deadline = time.monotonic() + timeout
+        return {p.spec.name: p.wait(deadline - time.monotonic()) for p in chosen}
 
     def stop(self, timeout: float = 20.0) -> dict:
         """

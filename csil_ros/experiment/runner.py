@@ -44,6 +44,15 @@ def _raise_interrupt(signum, frame):
 class ExperimentError(RuntimeError):
     """The experiment could not run to its end (a node died, a timeout); the message says why."""
 
+    def __init__(self, text: str, node: str = None):
+        """Say why; `node`: the node whose death ended the run, if one did."""
+        super().__init__(text)
+        self.node = node
+
+
+class ExperimentInterrupted(ExperimentError):
+    """SIGINT or SIGTERM reached the runner: every node was stopped."""
+
 
 def _setting(default, doc):
     return field(default=default, metadata={'doc': doc})
@@ -59,6 +68,10 @@ class ExperimentSettings:
                               "runner's pid modulo 99")
     run_dir: str = _setting('', "run folder; '' = runs/experiment/<task>-<method>-s<seed>")
     timeout_s: float = _setting(3600.0, 's, wall-clock limit of the whole run')
+    wall_budget_s: float = _setting(0.0, 's: end the run after this long even before '
+                                    'max_env_steps (a soak): the bridges are stopped first, the '
+                                    'counts settle, and the run ends complete with the '
+                                    'evaluations reached; 0 = run to max_env_steps')
     startup_timeout_s: float = _setting(600.0, 's until the first weights must be active '
                                         '(BC pretraining included)')
     shutdown_timeout_s: float = _setting(30.0, 's the nodes get to exit after SIGINT before '
@@ -75,6 +88,8 @@ class ExperimentSettings:
         for name in ('timeout_s', 'startup_timeout_s', 'shutdown_timeout_s'):
             if getattr(self, name) <= 0:
                 raise ValueError(f'experiment.{name} must be > 0')
+        if self.wall_budget_s < 0:
+            raise ValueError('experiment.wall_budget_s must be >= 0')
 
 
 def _section(raw: dict, node: str) -> dict:
@@ -149,6 +164,7 @@ class Experiment:
         self.ros_env = ros_env
         self.group = ProcessGroup(run_dir / 'logs', ros_env)
         self.namespaces = robot_namespaces(settings.robots)
+        self.ended_by = None  # 'env_steps', 'wall_budget', 'interrupted' or 'error'
 
     def _start_nodes(self):
         base = ['--params-file', str(self.params_file)]
@@ -167,8 +183,8 @@ class Experiment:
         if dead:
             process = dead[0]
             raise ExperimentError(
-                f'node {process.spec.name} exited with code {process.poll()} '
-                f'(log {process.log_path}); its last lines:\n{process.tail()}')
+                f'node {process.spec.name} {process.exit_text()} (log {process.log_path}); '
+                f'its last lines:\n{process.tail()}', process.spec.name)
 
     def run(self) -> dict:
         """Run to the end of the budget's final evaluation; return the summary."""
@@ -187,9 +203,11 @@ class Experiment:
             self._start_nodes()
             self._follow(monitor, executor, bar, start)
         except ExperimentError as err:
-            error = err
+            error, self.ended_by = err, 'error'
         except KeyboardInterrupt:
-            error = ExperimentError('interrupted (SIGINT or SIGTERM): every node was stopped')
+            error = ExperimentInterrupted('interrupted (SIGINT or SIGTERM): every node was '
+                                          'stopped')
+            self.ended_by = 'interrupted'
         finally:
             bar.close()
             exits = self.group.stop(self.settings.shutdown_timeout_s)
@@ -221,7 +239,13 @@ class Experiment:
                 shown = collected
             blocks = monitor.complete_blocks(robots, self.eval_episodes)
             bar.set_postfix_str(self._postfix(status, blocks), refresh=False)
-            if blocks and blocks[-1].env_steps >= self.budget:
+            done = bool(blocks) and blocks[-1].env_steps >= self.budget
+            budget = self.settings.wall_budget_s
+            if done or (budget and elapsed > budget):
+                self.ended_by = 'env_steps' if done else 'wall_budget'
+                if not done:  # no more steps, so no more transitions: the counts can settle
+                    self.group.stop_early({f'sim_bridge_{k}' for k in range(robots)},
+                                          self.settings.shutdown_timeout_s)
                 self._settle(monitor, executor)
                 return
 
@@ -260,6 +284,10 @@ class Experiment:
             'task': self.task, 'method': self.method, 'robots': robots,
             'env_steps_budget': self.budget * robots, 'wall_s': round(wall_s, 1),
             'complete': error is None, 'error': str(error) if error else None,
+            'ended_by': self.ended_by, 'interrupted': isinstance(error, ExperimentInterrupted),
+            'failed_node': getattr(error, 'node', None),
+            'published_transitions': dict(monitor.published),
+            'lost_transitions': monitor.lost(),
             'success_task': success_task, 'domain_id': self.domain_id,
             'bc': history[0] if history else None, 'final': history[-1] if history else None,
             'learner_status': monitor.learner_status, 'replay_status': monitor.replay_status,
