@@ -18,6 +18,9 @@ BENCHMARKS = {
                'task expert vs random policy (success, return); bridge lockstep steps/s vs raw'),
     'latency': ('csil_ros.bench.latency',
                 'policy node observation-to-command latency at 100 and 500 Hz under weight swaps'),
+    'soak': ('csil_ros.bench.soak',
+             'the node suite for N minutes with K robots: RSS growth per process, transitions '
+             'sent vs stored, steps/s per robot, learner updates/s'),
     'pipeline': ('csil_ros.bench.pipeline',
                  'online env steps/s of the ROS experiment (lockstep) vs the reference loop'),
     'sample-efficiency': ('csil_ros.bench.sample_efficiency',
