@@ -82,3 +82,21 @@ def test_time_limit_ends_the_episode_and_the_next_starts_one_tick_later(bridge):
     gap_s = (stamp_ns(bridge.joints[-1]) - stamp_ns(last)) / 1e9
     # One tick later; rcl timers keep their schedule, so a late tick is followed by an early one.
     assert 0 < gap_s < 2.5 / RATE_HZ
+
+
+def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
+    bridge.reset()
+    command = [0.5, -0.3, 0.2]
+    bridge.send(command)
+    bridge.spin_for(0.2)
+    before = bridge.fresh_diagnostics()
+    for values in ([float('nan'), 0.0, 0.0], [1.0, 2.0], [0.0, float('inf'), 0.0]):
+        bridge.send(values)
+        bridge.spin_for(0.05)
+    seen = len(bridge.joints)
+    bridge.spin_for(0.3)
+    after = bridge.fresh_diagnostics()
+    for key, added in (('refused_non_finite', 2), ('refused_wrong_length', 1)):
+        assert int(after[key]) - int(before[key]) == added, key
+    velocities = np.array([msg.velocity for msg in bridge.joints[seen:]])
+    np.testing.assert_allclose(velocities, np.tile(command, (len(velocities), 1)), atol=0.1)

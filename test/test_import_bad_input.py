@@ -214,3 +214,18 @@ def test_usage_errors_exit_2_and_existing_output_needs_force(tmp_path, capsys):
     assert run_push(capsys, tmp_path, tmp_path / 'bag', '--force')[0] == 0
     assert DemonstrationSet.load(output).num_episodes == 1
     assert not Path(str(output) + '.partial').exists()
+
+
+def test_a_command_of_the_wrong_length_or_with_inf_rejects_only_its_episode(tmp_path, capsys):
+    spans = push_bag(tmp_path / 'probe', episodes=3, steps=10)['episodes']
+    middle = [start + (end - start) // 2 + 7 for start, end, _ in spans]
+    push_bag(tmp_path / 'bag', episodes=3, steps=10, extra=[
+        ('/command', 'std_msgs/msg/Float64MultiArray', middle[1], command([1.0, 2.0])),
+        ('/command', 'std_msgs/msg/Float64MultiArray', middle[2],
+         command([float('inf'), 0.0, 0.0]))])
+    rc, out, _ = run_push(capsys, tmp_path, tmp_path / 'bag')
+    assert rc == 0 and '1 episodes, 10 transitions' in out
+    assert ('episode 1 (start 1001.550 s) (11 steps) rejected: a message that could not be read '
+            '(action (/command, std_msgs/msg/Float64MultiArray): data has 2 values, the contract '
+            'reads data[0]..data[2])') in out
+    assert 'episode 2 (start 1003.100 s) (11 steps) rejected: a NaN or inf value in action' in out
