@@ -5,17 +5,17 @@ Every class is fitted by BC (tiny and short, the same for all) to the bimodal 1-
 csil_ros/bench/figure2.py, states in [-1, 1]. Far from the data the stationary classes (HetStat,
 stationary flow) stay near the prior: small KL to the uniform prior (the coherent reward near
 0, seed Definition 1), the prior's spread, a mean near 0. The MLP and the MLP-fed flow do not:
-their means extrapolate to the action limits. With this short training the MLP saturates
-further out than in the figure (3000 steps), so the far states are |s| in [8, 50].
+their means extrapolate to the action limits. The states probed are the report's far band,
+|s| in [10, 50]: nearer, a few data widths out, the stationary flow-matching velocity has not
+vanished yet after the figure's longer training (see the report's near band).
 """
 
-from csil_ros.bench.figure2 import (CLASSES, far_statistics, figure, STATIONARY,
-                                    toy_demonstrations, train)
-import numpy as np
+from csil_ros.bench.figure2 import (band_states, BANDS, CLASSES, far_statistics, figure,
+                                    STATIONARY, symlog_states, toy_demonstrations, train)
 import pytest
 import torch
 
-FAR = np.concatenate((np.linspace(-50.0, -8.0, 6), np.linspace(8.0, 50.0, 6)))
+FAR = band_states(*BANDS['far'])
 
 
 @pytest.fixture(scope='module')
@@ -61,6 +61,6 @@ def test_heteroscedastic_classes_extrapolate_away_from_the_prior(fitted, kind):
 
 def test_figure_is_a_small_png(fitted, demos, tmp_path):
     path = tmp_path / 'figure2.png'
-    figure(fitted, demos, np.linspace(-6.0, 6.0, 61), str(path), per_state=8)
+    figure(fitted, demos, symlog_states(50.0, 61), str(path), per_state=8)
     data = path.read_bytes()
     assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) < 200_000

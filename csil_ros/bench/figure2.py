@@ -7,8 +7,10 @@ trained policy are drawn over a state range that extends well outside the data. 
 classes (HetStat, stationary spline flow, stationary flow matching) fit the data and return to
 their prior away from it; the heteroscedastic MLP and the MLP-fed flows extrapolate, most of
 them towards the action limits.
-The report gives, far from the data, the sample mean and spread and the KL divergence to the
-uniform prior of the coherent reward, the numbers test_figure2.py asserts.
+The report gives, near (|s| in [2, 6]) and far (|s| in [10, 50]) from the data, the sample mean
+and spread and the KL divergence to the uniform prior of the coherent reward, the numbers
+test_figure2.py asserts (far band). How far the data's influence reaches differs by class: the
+stationary flow-matching velocity extrapolates a few data widths before it vanishes.
 """
 
 import argparse
@@ -35,6 +37,8 @@ CLASSES = {
 }
 STATIONARY = ('hetstat', 'flow', 'flow_matching')
 DATA_RANGE = (-1.0, 1.0)
+# |state| bands of the report: a few data widths away, and far away
+BANDS = {'near': (2.0, 6.0), 'far': (10.0, 50.0)}
 
 
 def toy_demonstrations(count: int = 400, seed: int = 0):
@@ -92,6 +96,13 @@ def far_statistics(policy, states, per_state: int = 2000, seed: int = 0) -> dict
             'kl_to_prior': float(kl.mean(1).mean())}
 
 
+def symlog_states(state_range: float, count: int) -> np.ndarray:
+    """Return states evenly spaced on a symlog axis: linear in [-1, 1], log10 beyond."""
+    extent = 1.0 + np.log10(state_range)
+    u = np.linspace(-extent, extent, count)
+    return np.where(np.abs(u) <= 1.0, u, np.sign(u) * 10.0 ** (np.abs(u) - 1.0))
+
+
 def figure(results: dict, demos, states: np.ndarray, path: str, per_state: int) -> None:
     """Draw one panel per class: data, initial and trained samples; save a PNG."""
     import matplotlib
@@ -113,34 +124,40 @@ def figure(results: dict, demos, states: np.ndarray, path: str, per_state: int) 
                    color='tab:orange', alpha=0.5, linewidths=0, rasterized=True,
                    label='trained')
         ax.set_title(CLASSES[kind], fontsize=9)
+        ax.set_xscale('symlog', linthresh=1.0)
         ax.set_ylim(-1.05, 1.05)
-    for ax in axes[-1]:
-        ax.set_xlabel('state')
+    fig.supxlabel('state (symlog axis: linear on the data, logarithmic beyond)', fontsize=9)
     for ax in axes[:, 0]:
         ax.set_ylabel('action')
     axes[0, 0].legend(loc='lower left', fontsize=7, markerscale=5, frameon=False)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=80)
     pyplot.close(fig)
 
 
-def run(steps: int, state_range: float, far_from: float, output: str, width: int,
-        features: int, kinds=tuple(CLASSES)) -> dict:
+def band_states(low: float, high: float) -> np.ndarray:
+    """Return 12 states with |s| in [low, high], both signs."""
+    side = np.geomspace(low, high, 6)
+    return np.concatenate((-side, side))
+
+
+def run(steps: int, state_range: float, output: str, width: int, features: int,
+        kinds=tuple(CLASSES)) -> dict:
     """Train every class, write the figure when output is given, return the report."""
     torch.set_num_threads(1)
     demos = toy_demonstrations()
+    bands = {name: band_states(*limits) for name, limits in BANDS.items()}
     results, report = {}, {}
-    far = np.concatenate((np.linspace(-state_range, -far_from, 8),
-                          np.linspace(far_from, state_range, 8)))
     for kind in kinds:
         start = time.perf_counter()
         results[kind] = train(kind, demos, steps, width, features)
-        report[kind] = {'initial': far_statistics(results[kind][0], far),
-                        'trained': far_statistics(results[kind][1], far),
-                        'bc_seconds': round(time.perf_counter() - start, 1),
-                        'stationary': kind in STATIONARY}
+        seconds = time.perf_counter() - start
+        report[kind] = {
+            stage: {name: far_statistics(policy, states) for name, states in bands.items()}
+            for stage, policy in zip(('initial', 'trained'), results[kind])}
+        report[kind].update(bc_seconds=round(seconds, 1), stationary=kind in STATIONARY)
     if output:
-        figure(results, demos, np.linspace(-state_range, state_range, 121), output, 16)
+        figure(results, demos, symlog_states(state_range, 141), output, 12)
     return report
 
 
@@ -149,26 +166,23 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='csil-ros bench figure2', description=__doc__.strip(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--steps', type=int, default=3000, help='BC steps per class')
-    parser.add_argument('--range', type=float, default=6.0, dest='state_range',
+    parser.add_argument('--range', type=float, default=50.0, dest='state_range',
                         help='plot states in [-range, range] (the data lie in [-1, 1])')
-    parser.add_argument('--far-from', type=float, default=4.0,
-                        help='far statistics over |state| in [far-from, range]')
     parser.add_argument('--width', type=int, default=256, help='torso widths')
     parser.add_argument('--features', type=int, default=256, help='stationary features')
     parser.add_argument('--output', default='csil_ros/docs/figure2.png',
                         help="PNG path ('' = none)")
     parser.add_argument('--json', action='store_true', help='JSON object as the last line')
     args = parser.parse_args(argv)
-    report = run(args.steps, args.state_range, args.far_from, args.output, args.width,
-                 args.features)
-    print(f'far from the data (|state| in [{args.far_from}, {args.state_range}]), initial -> '
-          f'trained:')
+    report = run(args.steps, args.state_range, args.output, args.width, args.features)
+    print('KL to the uniform prior (nats) and |mean action|, initial -> trained, '
+          + ', '.join(f'{name} |s| in {limits}' for name, limits in BANDS.items()))
     for kind, row in report.items():
-        first, last = row['initial'], row['trained']
-        print(f'{CLASSES[kind]:28s} |mean| {first["abs_mean"]:.2f} -> {last["abs_mean"]:.2f}, '
-              f'std {first["std"]:.2f} -> {last["std"]:.2f}, KL to the uniform prior '
-              f'{first["kl_to_prior"]:.2f} -> {last["kl_to_prior"]:.2f} nats '
-              f'(BC {row["bc_seconds"]} s)')
+        cells = [f'{name}: KL {row["initial"][name]["kl_to_prior"]:.2f} -> '
+                 f'{row["trained"][name]["kl_to_prior"]:.2f}, |mean| '
+                 f'{row["initial"][name]["abs_mean"]:.2f} -> '
+                 f'{row["trained"][name]["abs_mean"]:.2f}' for name in BANDS]
+        print(f'{CLASSES[kind]:29s} ' + '; '.join(cells) + f' (BC {row["bc_seconds"]} s)')
     if args.output:
         print(f'figure: {args.output}')
     if args.json:
