@@ -295,7 +295,7 @@ policy:
     # arrived for this long (observation trigger: an ERROR spell, and the safe behaviour answers
     # the first observation after it); never while the node waits on purpose (no weights yet,
     # paced, done). Range 0.001 .. 3600.0. Default: 0.5. Read-only.
-    stale_observation_timeout_s: 0.5
+    stale_observation_timeout_s: 5.0
     # what the robot gets instead of a command computed from a bad (NaN/inf, not fitting the
     # contract) or stale observation: 'hold' (the last command again; nothing before the first),
     # 'fixed' (safe_command) or 'silent' (nothing). Default: hold. Read-only.

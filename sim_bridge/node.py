@@ -261,6 +261,11 @@ def main(argv=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # rclpy can take a message after the shutdown signal and fail converting it (seen under
+        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
+        if rclpy.ok():
+            raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -41,6 +41,9 @@ ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LO
 OBS_DIM, ACTION_DIM, STEPS = 16, 3, 100  # push: 100 steps per episode
 SEED = 4
 EVAL_EVERY = 200
+# Lockstep robots: a step slowed down by a loaded host is not a stale observation (as in the
+# generated experiment files); test_policy_safety.py tests the safe behaviour.
+LOCKSTEP_STALE = 'stale_observation_timeout_s:=5.0'
 
 
 def weights(version, seed=None, nan=False, obs_dim=OBS_DIM, config=PolicyConfig()):
@@ -162,7 +165,7 @@ def run():
         'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', namespace='/robot_2')
     processes['policy_0'] = policy_process(
         'robot_id:=0', f'eval_every_steps:={EVAL_EVERY}', 'eval_episodes:=1',
-        'pace_to_learner:=true', 'seed:=1', 'diagnostics_period_s:=0.2')
+        'pace_to_learner:=true', 'seed:=1', 'diagnostics_period_s:=0.2', LOCKSTEP_STALE)
     client = Client()
     state = {'client': client, 'processes': processes}
     try:
@@ -262,7 +265,7 @@ def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
     client.weights.publish(bytes_message(weights(3)))
     client.policy_status(0, lambda v: v['weights_version'] == '3')
     run['processes']['policy_1'] = policy_process('robot_id:=1', 'swap_at:=episode_end',
-                                                  namespace='/robot_1')
+                                                  LOCKSTEP_STALE, namespace='/robot_1')
     assert client.spin_until(lambda: client.commands['/robot_1'], timeout=30.0)
     assert client.spin_until(lambda: client.episodes['/robot_1'], timeout=10.0)
     report = client.episodes['/robot_1'][0]

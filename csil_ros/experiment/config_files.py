@@ -18,6 +18,9 @@ import yaml
 CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
 SECTION_ORDER = ('experiment', 'sim_bridge', 'replay', 'learner', 'policy')
 
+# A lockstep simulation goes stale only when it stalls: a step slowed down on a loaded host must
+# not end in the policy node's safe behaviour (csil_ros/nodes/README.md, Safe behaviour).
+LOCKSTEP_POLICY = {'stale_observation_timeout_s': 5.0}
 # Experiment name -> (title line, {section: {parameter: value}}): only what differs from the
 # node defaults. Demonstrations come from the bundled bags; the budget is sized for this
 # project's 2-core reference machine (README, "Two commands").
@@ -32,7 +35,8 @@ EXPERIMENTS = {
         'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
                     'min_online_transitions': 2000},
         'policy': {'contract': 'push', 'trigger': 'observation', 'pace_to_learner': True,
-                   'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 10000},
+                   'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 10000,
+                   **LOCKSTEP_POLICY},
     }),
 }
 
@@ -58,7 +62,8 @@ def _locomotion(task: str, title: str) -> tuple:
                     'min_online_transitions': 10000},
         # The paper runs 250k environment steps; 100k fit this project's 2-core machine.
         'policy': {'contract': task, 'trigger': 'observation', 'pace_to_learner': True,
-                   'eval_every_steps': 10000, 'eval_episodes': 10, 'max_env_steps': 100000},
+                   'eval_every_steps': 10000, 'eval_episodes': 10, 'max_env_steps': 100000,
+                   **LOCKSTEP_POLICY},
     })
 
 

@@ -266,8 +266,10 @@ class LearnerWorker(threading.Thread):
     def _publish_weights(self):
         self.weights_version += 1
         data = self.learner.export_policy(self.weights_version)
-        self.publish(data)
+        # On disk before it goes out: a learner killed at any moment restarts above every
+        # version a policy node may hold (published_version), never at one it would refuse.
         _atomic_write(self.settings.paths['policy'], data)
+        self.publish(data)
         self._published = (time.monotonic(), self.learner.counters['updates'])
         self.writer.add_scalar('learner/weights_version', self.weights_version,
                                self.learner.counters['updates'])

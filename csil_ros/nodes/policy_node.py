@@ -489,6 +489,11 @@ def main(argv=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # rclpy can take a message after the shutdown signal and fail converting it (seen under
+        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown()
         node.destroy_node()

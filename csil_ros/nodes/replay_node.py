@@ -353,6 +353,11 @@ def main(argv=None):
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # rclpy can take a message after the shutdown signal and fail converting it (seen under
+        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
+        if rclpy.ok():
+            raise
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
