@@ -76,6 +76,10 @@ FIELD_DOCS = {
                                'csil_no_refine)', None),
     'finetune.online_log_ratio_floor': ('clip of the log ratio in the refinement KL estimate, '
                                         'nats', (-100.0, 0.0)),
+    'finetune.reward_in_q': ('deviation from the reference (off = reference): the critic '
+                             'learns only the continuation gamma E[V(next state)] and the '
+                             'actor adds the reward model coherent reward differentiated '
+                             'through the action', None),
     'finetune.entropy_init': ('initial entropy temperature of SQIL and SAC, unitless',
                               (1e-9, 1e3)),
     'finetune.entropy_learning_rate': ('Adam learning rate of the SQIL/SAC temperature, per '
