@@ -22,6 +22,7 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, json_fro
                                      rows_message)
 import numpy as np
 import pytest
+from safetensors.numpy import save as save_safetensors
 from security_fixtures import MarkerPayload, pickle_payload
 from std_msgs.msg import String
 import torch
@@ -110,3 +111,14 @@ def test_message_sizes_are_capped_before_parsing():
         rows_from_message(msg, 16, 3)
     with pytest.raises(ValueError, match=f'above the cap of {MAX_JSON_CHARS}'):
         json_from_message(String(data='{"a": "' + 'x' * MAX_JSON_CHARS + '"}'))
+
+
+def test_safetensors_whose_length_looks_like_a_pickle_header_are_read(tmp_path):
+    """A header of 1408 bytes starts 0x80 0x05, as a protocol-5 pickle does: still safetensors."""
+    for size in range(64, 3000):
+        data = save_safetensors({'x': np.zeros(1)}, metadata={'pad': 'p' * size})
+        if data[:2] == b'\x80\x05':
+            break
+    assert data[:2] == b'\x80\x05'
+    with pytest.raises(PolicyFormatError, match='not a csil_ros policy'):
+        policy_info(data)  # parsed as safetensors: the format field is what is missing

@@ -114,7 +114,7 @@ class DemonstrationSet:
         if not path.is_file():
             raise FileNotFoundError(f'no demonstration file at {path}')
         with open(path, 'rb') as handle:
-            check_not_foreign(handle.read(8), str(path))
+            check_not_foreign(handle.read(16), str(path))
         try:
             with safe_open(str(path), framework='numpy') as handle:
                 meta = handle.metadata() or {}

@@ -8,8 +8,17 @@ when loaded; csil_ros never loads one from a topic or a user file, and says so.
 
 
 def foreign_format(head: bytes) -> str:
-    """Return what kind of known non-safetensors data starts with `head`, or ''."""
-    head = bytes(head[:8])
+    """
+    Return what kind of known non-safetensors data starts with `head` (9+ bytes), or ''.
+
+    Safetensors data starts with its header's length (8 bytes, little-endian) and then the
+    JSON header's '{': such bytes are never called foreign, whatever the length's bytes look
+    like (a length of 1408 starts 0x80 0x05, as a pickle of protocol 5 does). What is not
+    recognised here still goes to the safetensors parser, which runs no code.
+    """
+    head = bytes(head[:16])
+    if head[8:9] == b'{':
+        return ''
     if len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
         return 'a Python pickle'
     if head.startswith(b'PK\x03\x04'):
