@@ -15,6 +15,7 @@ import sys
 import tempfile
 import time
 
+from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
 from csil_ros.core.rate_limiter import RateLimiter
@@ -306,6 +307,39 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
         assert stand_in.latest('phase') == 'finetune'
         assert not {'bc', 'critic_pretrain'} & {s['phase'] for s in stand_in.status}
         _stopped_cleanly(learner, signal.SIGINT, within=5.0)
+    finally:
+        learner.stop()
+
+
+def test_a_learner_killed_mid_finetune_resumes_above_every_version(stand_in, tmp_path):
+    """SIGKILL while updating: the checkpoint is intact, the restart resumes and out-versions."""
+    run_dir, rows = tmp_path / 'run', 200
+    allowed = RateLimiter(1.0, MIN_ONLINE).allowed_updates(rows)
+    stand_in.add(stream_rows(1, rows))
+    learner = LearnerProcess(run_dir)
+    try:
+        assert stand_in.spin_until(lambda: stand_in.latest('updates', 0) >= 120, 60.0), \
+            learner.output()
+        learner.process.kill()  # SIGKILL: no final checkpoint, no final weights
+        assert learner.process.wait(timeout=10.0) == -signal.SIGKILL
+    finally:
+        learner.stop()
+    published = max(stand_in.weights)
+    state = load_checkpoint(run_dir / 'checkpoint.pt')  # an atomic write: never torn
+    resumed_at = int(state['learner']['counters']['updates'])
+    assert 50 <= resumed_at < allowed and state['node']['weights_version'] <= published
+    versions = len(stand_in.weights)
+    stand_in.status.clear()
+    learner = LearnerProcess(run_dir)
+    try:
+        assert stand_in.spin_until(lambda: len(stand_in.weights) > versions, 60.0), \
+            learner.output()
+        assert stand_in.weights[versions] > published  # policy nodes never refuse it
+        assert stand_in.spin_until(lambda: stand_in.latest('updates') == allowed
+                                   and stand_in.latest('online_transitions') == rows), \
+            learner.output()
+        assert not {'bc', 'critic_pretrain'} & {s['phase'] for s in stand_in.status}
+        _stopped_cleanly(learner)
     finally:
         learner.stop()
 
