@@ -231,8 +231,9 @@ learner:
       # clip of the log ratio in the refinement KL estimate, nats. Range -100.0 .. 0.0. Default:
       # -5.0. Read-only.
       online_log_ratio_floor: -5.0
-      # LearnerConfig field finetune.reward_in_q (csil_ros/core/config.py). Default: false.
-      # Read-only.
+      # deviation from the reference (off = reference): the critic learns only the continuation
+      # gamma E[V(next state)] and the actor adds the reward model coherent reward differentiated
+      # through the action. Default: false. Read-only.
       reward_in_q: false
       # initial entropy temperature of SQIL and SAC, unitless. Range 1e-09 .. 1000.0. Default: 0.1.
       # Read-only.
