@@ -52,7 +52,9 @@ def _run(params, run_dir, timeout=480):
 
 def _leftovers(run_dir):
     """Return the command lines of processes still running with this run's parameter file."""
-    out = subprocess.run(['ps', '-eo', 'args'], capture_output=True, text=True).stdout
+    # -ww: without it ps cuts lines at 80 columns when not on a terminal (as under pytest),
+    # before the run folder's name.
+    out = subprocess.run(['ps', '-ewwo', 'args'], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if str(run_dir) in line]
 
 
