@@ -11,7 +11,8 @@ labelled with the commanded joints. Triggers:
 * ``observation``: act as soon as every observation topic delivered its message with a new
   header stamp (a lockstep bridge steps once per command and waits for the next).
 * ``timer``: act at the control rate on the newest observation, as a real robot runs; a tick
-  without a new observation sends nothing (the robot holds its last command) and is counted.
+  without a new observation sends nothing (the robot holds its last command) and is counted,
+  until the newest observation is stale (below).
 
 Weights arrive latched on /csil/policy_weights and are parsed on their own thread; the control
 path only swaps a reference at the safe point (``swap_at``). Bytes that do not parse, another
