@@ -279,7 +279,7 @@ policy:
     eval_episodes: 20
     # collected environment steps after which collection stops, the final evaluation block runs and
     # no more commands are sent; 0 = no limit. Range 0 .. 2147483647. Default: 0. Read-only.
-    max_env_steps: 10000
+    max_env_steps: 8000
     # send no command (a lockstep bridge then waits too) while the collected step count is >=
     # accept_until / pace_robots of /csil/learner/status (0 until a status arrives); evaluation
     # episodes are never paced; false on a real robot. Default: false. Read-only.

@@ -29,13 +29,15 @@ EXPERIMENTS = {
         'sim_bridge': {'task': 'push', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/push_demos_mcap'], 'contract': 'push',
                    'demo_episodes': 10},
-        # BC 10k steps: 10 demonstrations fit in fewer than the reference's 25k. Critic
+        # 8000 collected steps keep the main command within 15 minutes on a 2-core CPU (12.3 min
+        # measured for 10000 steps, plus 1 min of setup). BC 10k steps: 10 demonstrations fit
+        # in fewer than the reference's 25k. Critic
         # pretraining 20k SARSA steps: after 5k the critic was far below its fixed point and
         # the online phase unlearned BC (README, "What the main job measures today").
         'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
                     'min_online_transitions': 2000},
         'policy': {'contract': 'push', 'trigger': 'observation', 'pace_to_learner': True,
-                   'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 10000,
+                   'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 8000,
                    **LOCKSTEP_POLICY},
     }),
 }
