@@ -107,6 +107,9 @@ def main(argv=None) -> int:
           f'{summary["method"]} after {final["env_steps"]} environment steps and '
           f'{final["updates"]} updates: evaluation {what} {final[key]:.2f}\n'
           f'wall {summary["wall_s"]:.0f} s; run folder: {run_dir}')
+    if summary['ended_by'] == 'wall_budget':
+        print(f'ended by the wall budget: {sum(summary["published_transitions"].values())} '
+              f'transitions published, lost {summary["lost_transitions"]}')
     return 0
 
 
