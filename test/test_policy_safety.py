@@ -26,6 +26,7 @@ from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.core.spaces import ActionBounds
 from csil_ros.nodes.episodes import EpisodeTracker, EvaluationSchedule
 from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, MAX_JSON_CHARS, WEIGHTS_TOPIC
+from csil_ros.nodes.outbox import Outbox
 from csil_ros.nodes.safety import CommandGuard
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped
@@ -379,3 +380,30 @@ def test_the_transition_before_a_fallback_is_dropped_and_recording_goes_on():
     assert steps == [0, 1, 4] and tracker.counts['dropped_interrupted'] == 1
     assert [int(row[1]) for row in tracker.rows] == [0, 1, 2]  # seq has no gap
     np.testing.assert_array_equal(tracker.rows[2][6:22], np.full(16, 4.0))
+
+
+def test_the_outbox_holds_messages_until_a_reader_matched():
+    os.environ.update(ROS_ENV)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    node = rclpy.create_node('outbox_test', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        publisher = node.create_publisher(String, '/outbox_test', QOS)
+        outbox = Outbox(publisher, lambda text: String(data=text), limit=3)
+        outbox.send(['a', 'b', 'c', 'd'])  # nobody reads: held, the oldest beyond 3 dropped
+        assert list(outbox.held) == ['b', 'c', 'd'] and outbox.dropped == 1
+        got = []
+        node.create_subscription(String, '/outbox_test', lambda msg: got.append(msg.data), QOS)
+        deadline = time.monotonic() + 10.0
+        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        outbox.send(['e'])
+        while len(got) < 4 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert got == ['b', 'c', 'd', 'e'] and not outbox.held
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -150,8 +150,11 @@ class Follower:
             return dict(self.transitions), self.updates
 
     def close(self):
-        """Stop spinning and shut the context down."""
-        self.executor.shutdown()
+        """Stop spinning, wait for the spinning thread, then shut the context down."""
+        # A thread still inside the executor's wait when the interpreter exits aborts the
+        # process ('terminate called without an active exception'): it must end first.
+        self.executor.shutdown(timeout_sec=5.0)
+        self.thread.join(timeout=10.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 

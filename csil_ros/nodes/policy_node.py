@@ -14,7 +14,8 @@ labelled with the commanded joints. Triggers:
   without a new observation sends nothing (the robot holds its last command) and is counted,
   until the newest observation is stale (below).
 
-Weights arrive latched on /csil/policy_weights and are parsed on their own thread; the control
+Weights arrive latched on /csil/policy_weights and are parsed on their own thread
+(csil_ros/nodes/policy_weights.py); the control
 path only swaps a reference at the safe point (``swap_at``). Bytes that do not parse, another
 architecture, NaN/inf, or a version not newer than the active one are refused and counted; the
 last good policy stays. Until the first weights arrive no command is sent. Collection episodes
@@ -32,21 +33,19 @@ reports the spell (ERROR) and answers the first observation after it with the sa
 Commands are clamped to the contract's bounds and, with ``max_command_change``, rate-limited.
 
 Every executed transition goes to /csil/transitions (csil_ros/nodes/episodes.py has the
-bookkeeping), every recorded episode to policy/episodes, and /diagnostics reports rates,
-latencies and counts about once a second.
+bookkeeping), every recorded episode to policy/episodes, each held until its topic has a reader
+(csil_ros/nodes/outbox.py), and /diagnostics reports rates, latencies and counts about once a
+second.
 """
 
 import argparse
 from collections import Counter
 import functools
 import json
-import queue
 import sys
-import threading
 import time
 
 from csil_ros.contract import compile_contract, ContractError, load_contract
-from csil_ros.core.serialization import policy_from_bytes, policy_info, PolicyFormatError
 from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
                                      EvaluationSchedule, StampedObservations)
 from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
@@ -54,10 +53,12 @@ from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DI
                                      json_message, LATCHED_QOS, LayoutError,
                                      LEARNER_STATUS_TOPIC, MAX_JSON_CHARS, rows_message,
                                      STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
+from csil_ros.nodes.outbox import Outbox
 from csil_ros.nodes.parameters import declare, help_text
 from csil_ros.nodes.paths import config_file
 from csil_ros.nodes.policy_contract import check_contract, command_label, message_class, relative
 from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
+from csil_ros.nodes.policy_weights import WeightsReceiver
 from csil_ros.nodes.safety import CommandGuard
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -71,6 +72,7 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
 WARN_THROTTLE_S = 5.0  # at most one warning of a kind this often
+MAX_HELD = 50_000  # transitions (about 16 MB) or reports held while their topic has no reader
 
 
 def _percentiles(samples):
@@ -108,13 +110,6 @@ class PolicyNode(Node):
         self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(
             [p['seed'], p['robot_id']]).generate_state(1)[0]))
         self.policy, self.version = None, 0  # the active policy and its weights version
-        self._lock = threading.Lock()  # guards the next three, set on the parsing thread
-        self._candidate = None  # (policy, PolicyInfo) parsed, waiting for the safe point
-        self._architecture = None  # of the first accepted weights: later ones must match
-        self.weights_refused, self._refusal = 0, ''
-        self._received = queue.Queue()  # weights bytes to parse; None ends the parsing thread
-        self._parser = threading.Thread(target=self._parse_weights, name='weights',
-                                        daemon=True)
         self._accept_until = 0.0  # from /csil/learner/status (pacing); 0 until one arrives
         self._observation = None  # the newest observation vector
         self._observed_at = None  # time.monotonic() when it was complete
@@ -143,11 +138,17 @@ class PolicyNode(Node):
             self.create_subscription(String, LEARNER_STATUS_TOPIC, self._on_status, STATUS_QOS)
         # Parsed weights wake the control path, which may have an observation waiting.
         self._weights_ready = self.create_guard_condition(self._act_on_observation)
+        self.weights = WeightsReceiver(self.obs_dim, self.action_dim,
+                                       self._weights_ready.trigger, self.get_logger())
         self._command = self.create_publisher(Float64MultiArray,
                                               relative(contract.action.topic), QOS)
         self._transitions = self.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC,
                                                   STREAM_QOS)
         self._episodes = self.create_publisher(String, EPISODES_TOPIC, STATUS_QOS)
+        # Held until the replay node (or the runner) reads them: csil_ros/nodes/outbox.py.
+        self._outbox_rows = Outbox(self._transitions, lambda row: rows_message(
+            row[None], self.obs_dim, self.action_dim), MAX_HELD)
+        self._outbox_reports = Outbox(self._episodes, json_message, MAX_HELD)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
                                                   DIAGNOSTICS_QOS)
         self.rate = p['control_rate_hz'] or contract.control_rate_hz
@@ -156,7 +157,6 @@ class PolicyNode(Node):
         else:
             self.create_timer(min(0.1, p['stale_observation_timeout_s'] / 2), self._watch)
         self.create_timer(p['diagnostics_period_s'], self._report)
-        self._parser.start()
         self.get_logger().info(
             f'contract {contract.name!r} ({self.obs_dim}-d observation from '
             f'{", ".join(relative(t) for t in self.compiled.observation_topics)}; '
@@ -293,54 +293,20 @@ class PolicyNode(Node):
         """Make parsed weights active if this is a safe point for them."""
         safe = (self.policy is None or not decision.record or decision.first
                 or (self.p['swap_at'] == 'tick' and decision.mode == COLLECT))
-        with self._lock:
-            candidate = self._candidate
-            if candidate is None or not safe:
-                return
-            self._candidate = None
-            self.policy, info = candidate
-            self.version = info.version
+        candidate = self.weights.take() if safe else None
+        if candidate is None:
+            return
+        self.policy, info = candidate
+        self.version = info.version
         self.get_logger().info(f'weights version {info.version} (learner step {info.step}) '
                                'active')
 
     def _on_weights(self, msg):
         """Hand received weights to the parsing thread (the control path never parses)."""
         try:
-            self._received.put(bytes_from_message(msg))
+            self.weights.receive(bytes_from_message(msg))
         except LayoutError as err:
-            self._refuse(err)
-
-    def _parse_weights(self):
-        """Check and build each received policy (own thread); keep the newest good one."""
-        while (data := self._received.get()) is not None:
-            try:
-                info = policy_info(data)
-                with self._lock:
-                    newest = max(self.version,
-                                 self._candidate[1].version if self._candidate else 0)
-                    architecture = self._architecture
-                if info.version <= newest:
-                    raise PolicyFormatError(f'version {info.version} is not newer than {newest}')
-                if (info.obs_dim, info.action_dim) != (self.obs_dim, self.action_dim):
-                    raise PolicyFormatError(
-                        f'a policy for {info.obs_dim}-d observations and {info.action_dim}-d '
-                        f'actions; the contract has {self.obs_dim} and {self.action_dim}')
-                policy, info = policy_from_bytes(data, architecture)
-            except PolicyFormatError as err:
-                self._refuse(err)
-                continue
-            with self._lock:
-                self._architecture = self._architecture or info.architecture()
-                self._candidate = (policy, info)
-            self._weights_ready.trigger()
-
-    def _refuse(self, err):
-        with self._lock:
-            self.weights_refused += 1
-            self._refusal = str(err)
-            count, version = self.weights_refused, self.version
-        self.get_logger().warning(f'refused weights ({count} so far), keeping version '
-                                  f'{version}: {err}')
+            self.weights.refuse(err)
 
     def _on_status(self, msg):
         try:
@@ -381,31 +347,26 @@ class PolicyNode(Node):
         self._act_on_observation()  # an end event can make the newest one final: never paced
 
     def _flush(self):
-        """Publish the transitions and episode reports the bookkeeping has ready."""
-        tracker = self.tracker
-        for row in tracker.rows:
-            self._transitions.publish(rows_message(row[None], self.obs_dim, self.action_dim))
-        for report in tracker.reports:
-            self._episodes.publish(json_message(report))
-            self.get_logger().debug(f'episode {report}')
-        tracker.rows.clear()
-        tracker.reports.clear()
+        """Publish the transitions and episode reports ready, once their topics have readers."""
+        self._outbox_rows.send(self.tracker.rows)
+        self._outbox_reports.send(self.tracker.reports)
+        self.tracker.rows.clear()
+        self.tracker.reports.clear()
 
     def destroy_node(self):
         """Stop the parsing thread, then destroy the node."""
-        self._received.put(None)
-        self._parser.join(timeout=10.0)
+        self.weights.close()
         super().destroy_node()
 
     def _report(self):
+        self._flush()  # what waited for a subscriber goes out once there is one
         now, commands = time.monotonic(), self.counts['commands']
         then, before = self._report_at
         self._report_at = (now, commands)
         rate = (commands - before) / max(now - then, 1e-9)
         inference, latency = _percentiles(self._inference), _percentiles(self._latency)
         self._inference, self._latency = [], []
-        with self._lock:
-            refused, refusal = self.weights_refused, self._refusal
+        refused, refusal = self.weights.status()
         tracker, assembler = self.tracker, self.assembler
         silent = now - self._observed_at if self._observed_at is not None else None
         decision = tracker.decision()
@@ -427,6 +388,8 @@ class PolicyNode(Node):
             'clamped_commands': guard['clamped'], 'rate_limited_commands': guard['rate_limited'],
             'non_finite_actions': guard['non_finite_actions'],
             'interrupted_transitions': tracker.counts['dropped_interrupted'],
+            'held_transitions': len(self._outbox_rows.held),
+            'dropped_unread_transitions': self._outbox_rows.dropped,
             'republished_messages': assembler.counts['republished'],
             'stale_messages': assembler.counts['stale'],
             'missed_ticks': self.counts['missed_ticks'],
