@@ -291,6 +291,7 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
 
     # Restart: no pretraining, the replay refilled from 0 without counting twice, a higher
     # version, and 20 updates per transition so that it trains when the signal comes.
+    stand_in.spin_until(lambda: False, timeout=1.0)  # the stopped learner's last messages
     stand_in.status.clear()
     requests = len(stand_in.requests)
     versions = len(stand_in.weights)
