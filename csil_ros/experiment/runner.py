@@ -189,6 +189,9 @@ class Experiment:
     def run(self) -> dict:
         """Run to the end of the budget's final evaluation; return the summary."""
         signal.signal(signal.SIGTERM, _raise_interrupt)  # stop the nodes as SIGINT does
+        # A process started in the background of a script (`csil-ros experiment &`, nohup, CI)
+        # inherits SIGINT ignored; the run must still stop cleanly on SIGINT, as documented.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         os.environ.update(self.ros_env)  # the monitor's middleware reads these at init
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=self.domain_id)
