@@ -180,6 +180,10 @@ learner:
       # Euler steps of the flow-matching ODE for samples and likelihoods, steps. Range 1 .. 1024.
       # Default: 8. Read-only.
       flow_matching_steps: 8
+      # action chunk H, actions per policy call executed open loop by the policy node (the policy
+      # emits H * d values, the critic bootstraps after the chunk with discount**H); 1 = one action
+      # per step; must match pretrained_policy. Range 1 .. 1000. Default: 1. Read-only.
+      chunk: 1
     critic:
       # width of both critic hidden layers, units. Range 1 .. 65536. Default: 256. Read-only.
       hidden_size: 256

@@ -8,6 +8,8 @@ f23a89b); a field that deviates says so.
 from dataclasses import asdict, dataclass, field
 import math
 
+from csil_ros.core.chunks import check_chunk
+
 # Variance floor of the HetStat policy and the reward bound it implies (sil/config.py).
 MIN_VAR = 1e-5
 MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
@@ -36,6 +38,11 @@ class PolicyConfig:
     flow_layers: int = 5  # rational-quadratic spline layers on [-1, 1] after the tanh (seed B.1)
     flow_bins: int = 8  # spline bins per layer (the seed does not say; zuko's default)
     flow_matching_steps: int = 8  # Euler steps of the flow-matching ODE (samples, likelihood)
+    # Action chunk H (seed Section 3, csil_ros/core/chunks.py): the policy emits H robot actions
+    # (H * d outputs) executed open loop; the critic takes them and bootstraps from the state
+    # after the chunk with gamma**H. Part of the architecture, so a policy node reads it from
+    # the weights. 1 = one action per step (the paper's experiments).
+    chunk: int = 1
 
     def __post_init__(self):
         """Validate the fields."""
@@ -55,6 +62,7 @@ class PolicyConfig:
             raise ValueError('mlp_log_std_min must be < mlp_log_std_max')
         if self.flow_matching_steps < 1:
             raise ValueError(f'flow_matching_steps must be >= 1, got {self.flow_matching_steps}')
+        self.chunk = check_chunk(self.chunk)
         if self.flow_layers < 1 or self.flow_bins < 2:
             raise ValueError(f'flow_layers must be >= 1 and flow_bins >= 2, got '
                              f'{self.flow_layers}, {self.flow_bins}')

@@ -6,11 +6,15 @@ The learner: networks, optimisers and counters of one run; phases are explicit c
     learner.start_finetuning()                              # actor, reward model, frozen pi_BC
     learner.pretrain_critic()                               # Phase 2 (SARSA)
     metrics = learner.update()                              # Phase 3, once per env step
+
+With action chunks of H (config.policy.chunk), action_dim is the policy's H * d, and the
+demonstrations and online transitions are chunk transitions (core/chunks.py).
 """
 
 import copy
 
 from csil_ros.core import bc, updates
+from csil_ros.core.chunks import chunk_discount, step_action_dim
 from csil_ros.core.config import LearnerConfig, MAX_REWARD, method_uses_coherent_reward
 from csil_ros.core.critics import Critic
 from csil_ros.core.data import DemonstrationSet
@@ -44,15 +48,22 @@ class Learner:
         if demos is not None and (demos.obs_dim, demos.action_dim) != (obs_dim, action_dim):
             raise ValueError(f'demonstrations have sizes ({demos.obs_dim}, {demos.action_dim}), '
                              f'the learner ({obs_dim}, {action_dim})')
+        # action_dim is the policy's: H * d with action chunks (core/chunks.py), so alpha,
+        # the prior and SAC's target entropy are those of the extended action.
+        self.chunk = config.policy.chunk
+        step_action_dim(action_dim, self.chunk)
         alpha = coherent_alpha(action_dim)
         ft = config.finetune
         if self.coherent:
             check_refinement_temperature(ft.beta, alpha)
+        # One transition is one chunk: the critic bootstraps H steps on. A chunk's coherent
+        # reward is bounded by MAX_REWARD as a step's is (alpha = 1 / (H d)).
+        gamma = chunk_discount(ft.discount, self.chunk)
         self.settings = updates.UpdateSettings(
             method=config.method, alpha=alpha, prior_log_prob=uniform_prior_log_prob(action_dim),
-            beta=ft.beta, gamma=ft.discount, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
+            beta=ft.beta, gamma=gamma, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
             refine_reward=ft.refine_reward, log_ratio_floor=ft.online_log_ratio_floor,
-            max_value=MAX_REWARD / (1.0 - ft.discount), target_entropy=-float(action_dim),
+            max_value=MAX_REWARD / (1.0 - gamma), target_entropy=-float(action_dim),
             reward_in_q=ft.reward_in_q)
 
         torch.manual_seed(config.seed)  # network initialisation

@@ -1,6 +1,9 @@
 """
 A policy as safetensors bytes: weights, architecture, normalisation, version and step.
 
+The architecture includes the action chunk H (PolicyConfig.chunk): a policy whose action_dim
+is H * d emits H robot actions per call, which a policy node executes open loop.
+
 These bytes travel on the weights topic and sit in run folders. Loading parses a bounded JSON
 header and raw tensors, never code, and refuses bytes whose architecture, names or shapes do not
 match what they claim or what the receiver expects, with a message that says what differs.
@@ -11,6 +14,7 @@ import hashlib
 import json
 import struct
 
+from csil_ros.core.chunks import step_action_dim
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.formats import check_not_foreign
 from csil_ros.core.policies import build_policy
@@ -38,6 +42,16 @@ class PolicyInfo:
     version: int
     step: int
     sha256: str
+
+    @property
+    def chunk(self) -> int:
+        """Return the action chunk H: the policy's action holds H robot actions."""
+        return self.config.chunk
+
+    @property
+    def step_action_dim(self) -> int:
+        """Return the robot's action size d (action_dim / H): a policy node sends H of them."""
+        return step_action_dim(self.action_dim, self.config.chunk)
 
     def architecture(self) -> dict:
         """Return the architecture as compared between sender and receiver."""
@@ -101,10 +115,12 @@ def policy_info(data: bytes) -> PolicyInfo:
     metadata = read_policy_metadata(data)
     try:
         arch = json.loads(metadata['architecture'])
-        return PolicyInfo(obs_dim=int(arch['obs_dim']), action_dim=int(arch['action_dim']),
+        info = PolicyInfo(obs_dim=int(arch['obs_dim']), action_dim=int(arch['action_dim']),
                           config=PolicyConfig(**arch['policy']),
                           version=int(metadata['version']), step=int(metadata['step']),
                           sha256=metadata['sha256'])
+        step_action_dim(info.action_dim, info.chunk)  # ValueError unless H divides it
+        return info
     except (KeyError, TypeError, ValueError) as err:
         raise PolicyFormatError(f'policy metadata incomplete or invalid: {err}') from None
 

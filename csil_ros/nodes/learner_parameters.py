@@ -48,6 +48,10 @@ FIELD_DOCS = {
     'policy.flow_bins': ('bins of each spline of the flow policies, bins', (2, 1024)),
     'policy.flow_matching_steps': ('Euler steps of the flow-matching ODE for samples and '
                                    'likelihoods, steps', (1, 1024)),
+    'policy.chunk': ('action chunk H, actions per policy call executed open loop by the policy '
+                     'node (the policy emits H * d values, the critic bootstraps after the '
+                     'chunk with discount**H); 1 = one action per step; must match '
+                     'pretrained_policy', (1, 1000)),
     'critic.hidden_size': ('width of both critic hidden layers, units', (1, 65536)),
     'critic.num_critics': ('critics reduced with min (1 as the reference, 2 = twin)', (1, 16)),
     'bc.steps': ('behavioural cloning Adam steps, steps (0 keeps the untrained policy)',

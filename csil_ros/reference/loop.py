@@ -3,6 +3,9 @@ The single-process reference loop: demonstrations, BC, critic pretraining, onlin
 
 No ROS transport: it is how the algorithm's quality is judged apart from the node suite.
 Resumable: a run folder with a checkpoint continues where it stopped (at an episode start).
+With action chunks (`--chunk H`, learner.policy.chunk) the policy emits H actions that
+collection and evaluation execute open loop; the learner gets chunk transitions of the
+demonstrations and of the online steps (csil_ros/core/chunks.py).
 
     csil-ros reference --config config/reference_push.yaml [--method sqil] [--seed 1]
 """
@@ -15,6 +18,8 @@ import sys
 import time
 
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from csil_ros.core.chunks import (ActionQueue, check_chunk, chunk_action_dim,
+                                  chunk_demonstrations, ChunkAssembler)
 from csil_ros.core.config import learner_config_from_dict, LearnerConfig, METHODS
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner, metrics_to_floats
@@ -27,6 +32,9 @@ from tqdm import tqdm
 import yaml
 
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes never reuse demonstration or training seeds
+# Command-line options that set a learner field: option -> (section or None, field).
+LEARNER_OVERRIDES = {'threads': (None, 'torch_threads'), 'device': (None, 'device'),
+                     'chunk': ('policy', 'chunk')}
 
 
 @dataclass
@@ -69,9 +77,11 @@ def load_config(path: str, overrides: dict) -> ReferenceConfig:
     config = ReferenceConfig(**values, learner=learner_config_from_dict(learner_values))
     if config.task not in TASK_NAMES:
         raise ValueError(f'unknown task {config.task!r}; known: {", ".join(TASK_NAMES)}')
-    for key in ('threads', 'device'):
+    for key, (section, name) in LEARNER_OVERRIDES.items():
         if overrides.get(key) is not None:
-            setattr(config.learner, 'torch_threads' if key == 'threads' else key, overrides[key])
+            target = getattr(config.learner, section) if section else config.learner
+            setattr(target, name, overrides[key])
+    check_chunk(config.learner.policy.chunk)
     return config
 
 
@@ -96,7 +106,12 @@ class ReferenceRun:
         self.demos.save(run_dir / 'demos.safetensors')
         self.demo_stats = demo_stats
         obs_dim, action_dim = self.demos.obs_dim, self.demos.action_dim
-        self.learner = Learner(obs_dim, action_dim, config.learner, self.demos)
+        chunk = config.learner.policy.chunk
+        self.learner = Learner(obs_dim, chunk_action_dim(action_dim, chunk), config.learner,
+                               chunk_demonstrations(self.demos, chunk))
+        # Online steps -> chunk transitions (rewards are not used by the coherent methods).
+        self.chunks = ChunkAssembler(chunk, obs_dim, action_dim, config.learner.finetune.discount)
+        self.actions = ActionQueue(action_dim)  # the running chunk of the collecting policy
         self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
 
     def _explore(self, obs):
@@ -143,17 +158,29 @@ class ReferenceRun:
         obs, _ = self.env.reset(seed=cfg.seed * 1000 + 500_000 + self.env_steps)
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, desc=f'{cfg.method} online',
                    unit='step', disable=not self.progress, mininterval=1.0)
-        metrics = {}
+        metrics, episode, step = {}, 0, 0
+        self.actions.clear()
+        # Updates start after min_online_transitions environment steps, as the node suite's
+        # rate limiter counts them (chunk transitions are fewer: windows cut by time limits).
+        warm_up = max(1, cfg.learner.replay.min_online_transitions)
         while self.env_steps < cfg.env_steps:
-            action = self._explore(obs)
+            action = self.actions.pop()
+            if action is None:
+                action = self.actions.start(self._explore(obs))
             next_obs, _, terminated, truncated, _ = self.env.step(action)
-            self.learner.online_replay.add(obs, action, 0.0, next_obs, terminated)
-            obs = next_obs
+            chunks = self.chunks.add([0], [episode], [step], [obs], [action], [0.0], [next_obs],
+                                     [terminated], [truncated])
+            if len(chunks):
+                self.learner.online_replay.add(chunks.observation, chunks.action, chunks.reward,
+                                               chunks.next_observation, chunks.terminal)
+            obs, step = next_obs, step + 1
             if terminated or truncated:
                 obs, _ = self.env.reset()
+                self.actions.clear()
+                episode, step = episode + 1, 0
             self.env_steps += 1
             bar.update(1)
-            if self.learner.ready_to_update():
+            if self.env_steps >= warm_up and len(self.learner.online_replay):
                 metrics = self.learner.update()
             if self.env_steps % cfg.eval_every == 0 or self.env_steps == cfg.env_steps:
                 self._record(self._evaluate(), time.time() - start, metrics)
@@ -257,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--eval-episodes', dest='eval_episodes', type=int)
     parser.add_argument('--exploration-scale', dest='exploration_scale', type=float,
                         help='multiplies the actor std when acting online (1: the actor)')
+    parser.add_argument('--chunk', type=int,
+                        help='actions per policy call, executed open loop (learner.policy.chunk)')
     parser.add_argument('--run-dir', dest='run_dir')
     parser.add_argument('--threads', type=int, help='torch CPU threads (0: one per core)')
     parser.add_argument('--device', help='cpu or cuda[:N]')

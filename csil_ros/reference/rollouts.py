@@ -1,16 +1,26 @@
-"""Episodes in a task env: demonstrations from an expert and deterministic evaluation."""
+"""
+Episodes in a task env: demonstrations from an expert and deterministic evaluation.
 
+act(obs) may return a chunk of H actions (H * d values, core/chunks.py): they are executed
+open loop, one per step, and the next call comes after the chunk (a new episode starts a new
+chunk). A d-valued action is a chunk of one.
+"""
+
+from csil_ros.core.chunks import ActionQueue
 from csil_ros.core.data import transitions_from_episodes
 import numpy as np
 
 
 def run_episode(env, act, seed):
-    """Roll out one episode with act(obs) -> unit action; return the episode dict and stats."""
+    """Roll out one episode with act(obs) -> unit action(s); return the episode dict and stats."""
     obs, _ = env.reset(seed=seed)
     observations, actions, total, info = [obs], [], 0.0, {}
     terminated = truncated = False
+    queue = ActionQueue(env.action_space.shape[0])
     while not (terminated or truncated):
-        action = np.asarray(act(obs), dtype=np.float32)
+        action = queue.pop()
+        if action is None:
+            action = queue.start(act(obs))
         obs, reward, terminated, truncated, info = env.step(action)
         observations.append(obs)
         actions.append(action)
