@@ -6,7 +6,8 @@ the store's append returned (csil_ros/nodes/README.md, Replay store). Round afte
 test feeds numbered rows, kills the node at a random moment, restarts it, and in the end reads
 the whole store back through a request: every acknowledged row is there once, in order, equal
 to what was sent. Rows that were sent but never acknowledged (in flight when the node died) are
-missing, never duplicated: policy nodes do not resend, their seq gaps show the loss.
+missing, never duplicated: this test's client does not resend them. A policy node does, from the
+replay's status, and test_replay_crash_recovery.py checks that it then loses nothing.
 """
 
 import random

@@ -103,6 +103,58 @@ def test_duplicates_restarts_and_gaps(tmp_path):
         assert store.robots.count == {0: 5}
 
 
+def with_seqs(first, seqs, robot=0):
+    """Return expected_rows from replay_seq `first` on, with the robot's seq column `seqs`."""
+    rows = expected_rows(first, len(seqs), robot)
+    rows[:, 1] = seqs
+    return rows
+
+
+def test_resent_rows_fill_gaps_once_and_reopen_rebuilds_them(tmp_path):
+    with open_store(tmp_path, segment_records=4) as store:
+        store.append(with_seqs(1, [0, 1, 4, 5, 9]))  # 2, 3 and 6, 7, 8 missing
+        assert store.robots.gaps == {0: 5} and store.robots.missing(16) == {0: [[2, 3], [6, 8]]}
+        batch = with_seqs(6, [3, 3, 7, 5, 10, 2])  # fill, twice, fill, stored, new, fill
+        duplicate = store.robots.duplicates(batch)
+        assert duplicate.tolist() == [False, True, False, True, False, False]
+        store.append(batch[~duplicate])
+        assert store.robots.gaps == {0: 2} and store.robots.filled == {0: 3}
+        assert store.robots.missing(16) == {0: [[6, 6], [8, 8]]}
+        assert store.robots.missing(1) == {0: [[6, 8]]}  # the last shown reaches the end
+        assert (store.robots.last, store.robots.count) == ({0: 10}, {0: 9})
+        stored = store.read_after(0, 100)[1]
+    with open_store(tmp_path, segment_records=4) as store:  # rebuilt from the records
+        assert store.robots.missing(16) == {0: [[6, 6], [8, 8]]}
+        assert (store.robots.gaps, store.robots.filled) == ({0: 2}, {0: 3})
+        assert (store.robots.last, store.robots.count) == ({0: 10}, {0: 9})
+        assert store.robots.duplicates(stored).all()  # every stored row again: all refused
+        later = with_seqs(10, [8, 6])
+        assert not store.robots.duplicates(later).any()
+        store.append(later)
+        assert store.robots.gaps == {0: 0} and store.robots.missing(16) == {}
+        seqs = store.read_after(0, 100)[1][:, 1].astype(int).tolist()
+    assert sorted(seqs) == list(range(11))  # each seq once, late ones at later replay_seqs
+
+
+def test_seq_0_again_is_a_resend_if_equal_and_a_restart_if_not(tmp_path):
+    with open_store(tmp_path) as store:
+        store.append(with_seqs(1, [0, 1, 3]))
+        first = store.read_after(0, 1)[1]
+        assert store.robots.duplicates(first).all()  # seq 0 resent: the same row
+        restart = with_seqs(4, [0, 1])
+        assert not store.robots.duplicates(restart).any()
+        store.append(restart)
+        assert store.robots.restarts == {0: 1} and store.robots.last == {0: 1}
+        assert store.robots.gaps == {0: 1} and store.robots.missing(16) == {}  # seq 2: lost
+        assert not store.robots.duplicates(with_seqs(6, [2])).any()  # the new session's 2
+    with open_store(tmp_path) as store:
+        assert (store.robots.restarts, store.robots.gaps, store.robots.count) == (
+            {0: 1}, {0: 1}, {0: 5})
+        assert store.robots.duplicates(restart).all()
+        store.append(with_seqs(6, [3]))  # the new session goes on where it was
+        assert store.robots.last == {0: 3} and store.robots.missing(16) == {0: [[2, 2]]}
+
+
 def test_torn_tail_is_cut_and_reported(tmp_path):
     with open_store(tmp_path, segment_records=100) as store:
         store.append(expected_rows(1, 10))

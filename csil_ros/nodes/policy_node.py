@@ -33,9 +33,9 @@ reports the spell (ERROR) and answers the first observation after it with the sa
 Commands are clamped to the contract's bounds and, with ``max_command_change``, rate-limited.
 
 Every executed transition goes to /csil/transitions (csil_ros/nodes/episodes.py has the
-bookkeeping), every recorded episode to policy/episodes, each held until its topic has a reader
-(csil_ros/nodes/outbox.py), and /diagnostics reports rates, latencies and counts about once a
-second.
+bookkeeping), every recorded episode to policy/episodes, each held until its topic has a reader,
+transitions resent until /csil/replay/status shows them stored (csil_ros/nodes/outbox.py), and
+/diagnostics reports rates, latencies and counts about once a second.
 """
 
 import argparse
@@ -51,9 +51,10 @@ from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
 from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
                                      DIAGNOSTICS_TOPIC, EPISODES_TOPIC, json_from_message,
                                      json_message, LATCHED_QOS, LayoutError,
-                                     LEARNER_STATUS_TOPIC, MAX_JSON_CHARS, rows_message,
-                                     STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
-from csil_ros.nodes.outbox import Outbox
+                                     LEARNER_STATUS_TOPIC, MAX_JSON_CHARS,
+                                     REPLAY_STATUS_TOPIC, rows_message, STATUS_QOS,
+                                     STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
+from csil_ros.nodes.outbox import Outbox, TransitionOutbox
 from csil_ros.nodes.parameters import declare, help_text
 from csil_ros.nodes.paths import config_file
 from csil_ros.nodes.policy_contract import check_contract, command_label, message_class, relative
@@ -145,9 +146,12 @@ class PolicyNode(Node):
         self._transitions = self.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC,
                                                   STREAM_QOS)
         self._episodes = self.create_publisher(String, EPISODES_TOPIC, STATUS_QOS)
-        # Held until the replay node (or the runner) reads them: csil_ros/nodes/outbox.py.
-        self._outbox_rows = Outbox(self._transitions, lambda row: rows_message(
-            row[None], self.obs_dim, self.action_dim), MAX_HELD)
+        # Held until the replay node (or the runner) reads them, transitions resent until the
+        # replay's status shows them stored: csil_ros/nodes/outbox.py.
+        self._outbox_rows = TransitionOutbox(self._transitions, lambda row: rows_message(
+            row[None], self.obs_dim, self.action_dim), MAX_HELD, p['robot_id'])
+        self.create_subscription(String, REPLAY_STATUS_TOPIC, self._on_replay_status,
+                                 STATUS_QOS)
         self._outbox_reports = Outbox(self._episodes, json_message, MAX_HELD)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
                                                   DIAGNOSTICS_QOS)
@@ -317,6 +321,13 @@ class PolicyNode(Node):
             return
         self._act_on_observation()
 
+    def _on_replay_status(self, msg):
+        try:
+            self._outbox_rows.acknowledge(json_from_message(msg))
+        except ValueError as err:
+            self.counts['refused_status'] += 1
+            self._warn(f'unreadable replay status: {err}')
+
     def _on_event(self, msg):
         spec = self._episodes_spec
         try:
@@ -402,7 +413,7 @@ class PolicyNode(Node):
             'late_end_events': tracker.counts['late_end_events'],
             'late_end_mislabelled': tracker.counts['late_end_mislabelled'],
             'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
-            'done': done}
+            'done': done, **self._outbox_rows.diagnostics()}
         trouble = []
         if self._stale:
             trouble.append(f'stale: no new observation for {silent:.1f} s, safe behaviour '

@@ -6,18 +6,23 @@ The replay node: demonstrations for the learners, and every online transition, s
 At start it loads the demonstration set (a .safetensors file, or rosbags imported through a
 contract) and publishes it latched on /csil/replay/demonstrations. Transitions from the policy
 nodes (/csil/transitions) are checked (layout, finite values, robot and seq ids, duplicates per
-robot), appended to the append-only store in ``store_dir`` (csil_ros/store) and streamed with
-their replay_seq on /csil/replay/stream. A learner that asks on /csil/replay/request gets every
-stored row after the replay_seq it names, in batches sent from a timer, so a long history never
-holds up ingestion. A restart on the same store_dir keeps the numbering and serves the old
-history. /csil/replay/status (JSON) and /diagnostics report the counts; SIGINT or SIGTERM closes
-the store (fsync) and exits 0. Topics and layouts: csil_ros/nodes/README.md.
+robot; a row resent into a gap of its robot's seqs is kept), appended to the append-only store
+in ``store_dir`` (csil_ros/store) and streamed with their replay_seq on /csil/replay/stream. A
+learner that asks on /csil/replay/request gets every stored row after the replay_seq it names,
+in batches sent from a timer, so a long history never holds up ingestion. A restart on the same
+store_dir keeps the numbering and serves the old history. /csil/replay/status (JSON) and
+/diagnostics report the counts; the status also tells the policy nodes what is stored (per
+robot: the last seq and the missing ones) and which process this is (`instance`, new at every
+start), so that they resend what a dead replay node never stored (csil_ros/nodes/outbox.py).
+SIGINT or SIGTERM closes the store (fsync) and exits 0. Topics and layouts:
+csil_ros/nodes/README.md.
 """
 
 import argparse
 import signal
 import sys
 import time
+import uuid
 
 from csil_ros.contract.schema import ContractError, load_contract
 from csil_ros.contract.vectorize import compile_contract
@@ -27,6 +32,7 @@ from csil_ros.importer.reader import BagError
 from csil_ros.nodes import messages
 from csil_ros.nodes.parameters import declare, descriptor, help_text
 from csil_ros.nodes.paths import config_file, data_path, package_roots
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
 from csil_ros.store import StoreCorruption, StoreError, TransitionStore, valid_ids
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -38,6 +44,7 @@ from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 
 NODE_NAME = 'replay'
+MISSING_RANGES_SHOWN = 16  # per robot in the status; the last one shown reaches the last missing
 # name -> (default, description with unit, (low, high) or None, read-only)
 PARAMETERS = {
     'store_dir': ('', 'folder of the durable transition store (created if absent; required). A '
@@ -137,6 +144,7 @@ class ReplayNode(Node):
             fsync_period_s=self._value('fsync_period_s'),
             segment_records=self._value('segment_records'))
         self.batch_rows = self._value('stream_batch_rows')
+        self.instance = uuid.uuid4().hex  # tells this process from the one before on the store
         self.counts = dict.fromkeys(('messages', 'rows', 'duplicates', 'layout_errors',
                                      'non_finite', 'invalid_ids', 'store_errors',
                                      'bad_requests', 'requests', 'served_rows'), 0)
@@ -173,7 +181,8 @@ class ReplayNode(Node):
         else:
             log.info(f'publishing {self.demos.num_episodes} demonstration episodes '
                      f'({len(self.demos.observation)} transitions)')
-        log.info(f'store {self.store.path}: {self.store.recovery_report.summary()}')
+        log.info(f'store {self.store.path}: {self.store.recovery_report.summary()}; '
+                 f'instance {self.instance}')
         if self.store.recovery_report.truncated_file:
             log.warning(f'the store had a torn tail (an interrupted write): '
                         f'{self.store.recovery_report.truncated_records} records cut')
@@ -236,9 +245,9 @@ class ReplayNode(Node):
             self._warn('store_errors', f'lost {len(rows)} transitions: {err}', error=True)
             return
         missing = sum(self.store.robots.gaps.values()) - gaps
-        if missing:
-            self._warn('gaps', f'{missing} transitions never arrived (seq gaps; '
-                       f'{gaps + missing} so far)')
+        if missing > 0:
+            self._warn('gaps', f'{missing} transitions never arrived (seq gaps, '
+                       f'{gaps + missing} now; a resent row fills its gap)')
         self._publish_stream(seqs, rows)
 
     def _on_request(self, msg):
@@ -279,10 +288,14 @@ class ReplayNode(Node):
         """Return the fields of /csil/replay/status."""
         robots = self.store.robots
         return {
+            'instance': self.instance,
             'stored': self.store.count, 'last_replay_seq': self.store.last_seq,
             'per_robot': {str(r): n for r, n in sorted(robots.count.items())},
             'per_robot_last_seq': {str(r): n for r, n in sorted(robots.last.items())},
-            'gaps': sum(robots.gaps.values()), 'restarts': sum(robots.restarts.values()),
+            'per_robot_missing': {str(r): ranges for r, ranges in
+                                  sorted(robots.missing(MISSING_RANGES_SHOWN).items())},
+            'gaps': sum(robots.gaps.values()), 'filled': sum(robots.filled.values()),
+            'restarts': sum(robots.restarts.values()),
             'duplicates': self.counts['duplicates'],
             'layout_errors': self.counts['layout_errors'],
             'non_finite': self.counts['non_finite'], 'invalid_ids': self.counts['invalid_ids'],
@@ -332,9 +345,10 @@ def main(argv=None):
         epilog=help_text(PARAMETERS, NODE_NAME),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
-    try:
-        node = ReplayNode()
+    try:  # a refused start destroys its half-made node first (startup.py) and exits at once
+        node = construct(ReplayNode)
     except (ValueError, OSError, ParameterException, ContractError, BagError, ImportFailed,
             StoreError, StoreCorruption) as err:
         print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
