@@ -85,6 +85,23 @@ def test_spline_equals_zukos_monotonic_rqs_transform_on_the_unit_interval():
     assert torch.allclose(back_ladj, ladj, atol=1e-8)
 
 
+def test_inverse_stays_finite_for_narrow_steep_bins_in_float32():
+    # Parameters 10x those at which float32 rounding put the inverse's root past its bin
+    # (NaN log-slopes: a flow_mlp run diverged in the node suite); also at the end knots.
+    gen = torch.Generator().manual_seed(0)
+    bins = 8
+    params = 10.0 * torch.randn(20000, 1, spline_parameter_count(bins), generator=gen)
+    knots = spline_knots(params, bins)
+    x = torch.rand(20000, 1, generator=gen) * 2.0 - 1.0
+    y, ladj = spline_forward(knots, x)
+    y[:100], y[100:200] = 1.0, -1.0
+    back, back_ladj = spline_inverse(knots, y)
+    assert torch.isfinite(back).all() and torch.isfinite(back_ladj).all()
+    assert (back.abs() <= 1.0 + 1e-6).all()
+    inside = slice(200, None)
+    assert torch.allclose(spline_forward(knots, back)[0][inside], y[inside], atol=1e-3)
+
+
 def test_density_integrates_to_one_on_the_action_interval():
     for seed in range(3):
         dist = _random_flow(seed=seed)

@@ -90,7 +90,10 @@ def spline_inverse(knots: torch.Tensor, y: torch.Tensor):
     a = (y1 - y0) * (s - d0) + offset * curvature
     b = (y1 - y0) * d0 - offset * curvature
     c = -s * offset
-    z = 2.0 * c / (-b - torch.sqrt(b.square() - 4.0 * a * c))
+    # The root lies in [0, 1]; in float32 a narrow, steep bin (MLP-fed splines after a few
+    # updates) rounds it just past 1, where the log-slope is NaN: a NaN coherent reward ended a
+    # flow_mlp run in the node suite at update 12. Clamped, as the discriminant (>= 0 exactly).
+    z = (2.0 * c / (-b - torch.sqrt((b.square() - 4.0 * a * c).clamp_min(0.0)))).clamp(0.0, 1.0)
     x = x0 + z * (x1 - x0)
     return torch.where(inside, x, y), inside * _log_slope(z, s, d0, d1)
 
