@@ -114,6 +114,7 @@ class PolicyNode(Node):
         self._accept_until = 0.0  # from /csil/learner/status (pacing); 0 until one arrives
         self._observation = None  # the newest observation vector
         self._observed_at = None  # time.monotonic() when it was complete
+        self._answered_at = None  # time.monotonic() of the latest command or safe behaviour
         self._waited = False  # the newest observation was held back (pacing) before its command
         self._bad = False  # timer trigger: the newest observation is bad, not yet answered
         self._stale = False  # in a stale spell (module docstring)
@@ -215,7 +216,7 @@ class PolicyNode(Node):
     def _on_tick(self):
         if self._done or self._observed_at is None:
             return
-        stale = self._is_stale()
+        stale = self._is_stale(self._observed_at)
         if self.policy is None:  # the first weights become active at an action
             if not (stale or self._bad):
                 self._act()
@@ -234,22 +235,24 @@ class PolicyNode(Node):
         else:
             self._act()
 
-    def _is_stale(self) -> bool:
-        """Return whether the newest observation is older than the timeout (timers only)."""
+    def _is_stale(self, since: float) -> bool:
+        """Return whether `since` (a time.monotonic()) is longer ago than the timeout."""
         now, timeout = time.monotonic(), self.p['stale_observation_timeout_s']
         stalled = now - self._timer_at > timeout
         self._timer_at = now
         # A timer this late means this process itself stalled: observations may be waiting
         # in its queue, so they are taken before anything is called stale.
-        return not stalled and now - self._observed_at > timeout
+        return not stalled and now - since > timeout
 
     def _watch(self):
         """Observation trigger: notice a stale spell (module docstring)."""
-        if (self._stale or not self._controlling() or self._observed_at is None
+        # From the answer on, not the observation: that may have waited on purpose (for the
+        # first weights, paced) before its answer.
+        if (self._stale or not self._controlling() or self._answered_at is None
                 or self.tracker.decision() is not None):  # none yet, or not answered yet
             self._timer_at = time.monotonic()
             return
-        if self._is_stale():
+        if self._is_stale(self._answered_at):
             self._stale_spell()
 
     def _fallback(self):
@@ -257,6 +260,7 @@ class PolicyNode(Node):
         command = self.guard.fallback()
         if command is not None:
             self._command.publish(command_message(command, self.label))
+        self._answered_at = time.monotonic()
         self.tracker.interrupt()
         self._flush()
 
@@ -286,6 +290,7 @@ class PolicyNode(Node):
             self._fallback()
             return
         self._command.publish(command_message(physical, self.label))
+        self._answered_at = time.monotonic()
         self._inference.append(computed - start)
         if not self._waited:
             self._latency.append(time.monotonic() - self._observed_at)
