@@ -2,13 +2,18 @@
 The sample-efficiency harness: a tiny grid in the reference transport, resumed without rerunning.
 
 Learning quality is not checked here (that is what the harness measures); the checks are that a
-grid runs, that finished cells are skipped on a second invocation, and that the aggregate holds
-quartiles consistent with the per-run metrics.
+grid runs, that finished cells are skipped on a second invocation, that the aggregate holds
+quartiles consistent with the per-run metrics, and that policy kinds are kept apart (results
+keyed by method and kind, resumed from folders made here without training).
 """
 
 import json
 
-from csil_ros.bench.sample_efficiency import cell_summary, main, parse_override
+from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
+                                              run_label)
+from csil_ros.core.config import PolicyConfig
+from csil_ros.core.policies import build_policy
+from csil_ros.core.serialization import policy_to_bytes
 import numpy as np
 import pytest
 
@@ -52,3 +57,54 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
     assert (tmp_path / 'push_d10.png').stat().st_size > 10_000
     assert main(args) == 0
     assert 'running' not in capsys.readouterr().out
+
+
+def test_runs_are_keyed_by_method_and_actual_policy_kind():
+    """One label per (method, kind the learner trains); the method alone for its own kind."""
+    assert run_label('csil', 'hetstat') == 'csil' and run_label('csil_mlp', 'mlp') == 'csil_mlp'
+    assert run_label('csil', 'flow') == 'csil-flow'
+    runs = grid_runs(['csil', 'csil_mlp', 'sqil'], ['hetstat', 'flow'], {})
+    assert runs == [('csil', 'csil', 'hetstat'), ('csil-flow', 'csil', 'flow'),
+                    ('csil_mlp', 'csil_mlp', 'mlp'),  # csil_mlp forces the MLP policy: once
+                    ('sqil', 'sqil', 'hetstat'), ('sqil-flow', 'sqil', 'flow')]
+    # Without --policy-kinds the experiment file's kind (or --set learner.policy.kind) counts.
+    learner = {'policy': {'kind': 'flow_matching', 'hidden_sizes': [256, 256]}}
+    assert grid_runs(['csil'], None, learner) == [
+        ('csil-flow_matching', 'csil', 'flow_matching')]
+    assert grid_runs(['csil'], None, {}) == [('csil', 'csil', 'hetstat')]
+
+
+def _finished_run(run_dir, kind, success):
+    """Write what a finished run leaves that the harness reads: summary, metrics, policy."""
+    run_dir.mkdir(parents=True)
+    (run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
+    rows = [{'env_steps': steps, 'eval_success_rate': value, 'eval_return_mean': 0.0}
+            for steps, value in ((0, success[0]), (200, success[1]))]
+    (run_dir / 'metrics.json').write_text(json.dumps({'evaluations': rows}))
+    config = PolicyConfig(kind=kind, hidden_sizes=(8,), bottleneck=4, num_features=8,
+                          flow_layers=1)
+    (run_dir / 'policy.safetensors').write_bytes(
+        policy_to_bytes(build_policy(16, 3, config), 3, 200))
+
+
+def test_kinds_are_resumed_apart_and_a_wrong_kind_is_refused(tmp_path, capsys):
+    """Finished folders per kind are read, not rerun; a folder of another kind is an error."""
+    _finished_run(tmp_path / 'push' / 'd10' / 'csil' / 's0', 'hetstat', (0.5, 0.4))
+    _finished_run(tmp_path / 'push' / 'd10' / 'csil-flow' / 's0', 'flow', (0.3, 0.6))
+    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+            '--results', str(tmp_path), '--json']
+    assert main(args + ['--policy-kinds', 'hetstat', 'flow']) == 0
+    out = capsys.readouterr().out
+    assert 'running' not in out
+    cells = {c['label']: c for c in json.loads(out.strip().splitlines()[-1])['cells']}
+    assert sorted(cells) == ['csil', 'csil-flow']
+    assert cells['csil']['policy_kind'] == 'hetstat' and cells['csil']['median'] == [0.5, 0.4]
+    assert cells['csil-flow']['policy_kind'] == 'flow'
+    assert cells['csil-flow']['median'] == [0.3, 0.6]
+    # The experiment file's kind by override reaches the same folder.
+    assert main(args + ['--set', 'learner.policy.kind=flow']) == 0
+    (cell,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['cells']
+    assert cell['label'] == 'csil-flow' and cell['median'] == [0.3, 0.6]
+    _finished_run(tmp_path / 'push' / 'd10' / 'csil-flow_mlp' / 's0', 'hetstat', (0.1, 0.1))
+    with pytest.raises(ValueError, match="policy kind 'hetstat', not 'flow_mlp'"):
+        main(args + ['--policy-kinds', 'flow_mlp'])

@@ -1,5 +1,5 @@
 """
-`csil-ros bench sample-efficiency`: methods x tasks x demonstration counts x seeds, resumable.
+`csil-ros bench sample-efficiency`: methods x policy kinds x tasks x demos x seeds, resumable.
 
 Each cell runs through the ROS node suite in lockstep (`--transport ros`, the experiment
 runner with the task's `config/experiment_<task>.yaml`) or the single-process reference loop
@@ -7,9 +7,15 @@ runner with the task's `config/experiment_<task>.yaml`) or the single-process re
 summary.json says complete) is never rerun, so the command can be stopped and restarted at
 will; results go to one folder:
 
-    <results>/<task>/d<demos>/<method>/s<seed>/   one run folder each
-    <results>/aggregate.json                      every cell's curves and summary figures
-    <results>/<task>_d<demos>.png                 learning curves: median and quartiles per method
+    <results>/<task>/d<demos>/<label>/s<seed>/   one run folder each
+    <results>/aggregate.json                     every cell's curves and summary figures
+    <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
+
+The label is the method, with `-<kind>` appended when the run's policy kind is not the method's
+own (hetstat; mlp for csil_mlp): `--policy-kinds hetstat flow` runs csil/ and csil-flow/. The
+kind comes from `--policy-kinds`, else from the experiment file and `--set
+learner.policy.kind=...`; either way one label is one (method, kind), and a finished run folder
+whose final policy is of another kind is an error, never a result.
 
 BC is the deployed starting point: its level is each run's first evaluation (weights version
 1, before any update), so it needs no runs of its own. Scores are success rates (push) or
@@ -25,7 +31,8 @@ from pathlib import Path
 
 from csil_ros.bench.sample_efficiency_plots import plot_cell
 from csil_ros.contract.schema import load_contract
-from csil_ros.core.config import learner_config_from_dict
+from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
+from csil_ros.core.serialization import policy_info
 from csil_ros.experiment.config_files import CONFIG_DIR
 from csil_ros.experiment.runner import Experiment, ExperimentSettings, load_parameter_file
 from csil_ros.importer.cli import import_demonstrations
@@ -108,6 +115,47 @@ def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides
     return load_rows(run_dir)
 
 
+def policy_kind(method: str, learner: dict) -> str:
+    """Return the policy kind `method` trains with a learner section (csil_mlp forces mlp)."""
+    policy = dict(learner.get('policy') or {})
+    return learner_config_from_dict({'method': method, 'policy': policy}).policy.kind
+
+
+def run_label(method: str, kind: str) -> str:
+    """Return a run's results name: the method, with -<kind> unless kind is the method's own."""
+    return method if kind == policy_kind(method, {}) else f'{method}-{kind}'
+
+
+def grid_runs(methods, kinds, learner: dict) -> list:
+    """
+    Return the (label, method, kind) runs of one task, each (method, actual kind) once.
+
+    kinds None: the kind of the learner section (the experiment file with its overrides).
+    csil_mlp trains the MLP policy whatever the kind asked, so it appears once.
+    """
+    runs = {}
+    for method in methods:
+        for kind in kinds or [None]:
+            section = learner if kind is None else {**learner, 'policy': {
+                **(learner.get('policy') or {}), 'kind': kind}}
+            actual = policy_kind(method, section)
+            runs.setdefault(run_label(method, actual), (method, actual))
+    return [(label, method, kind) for label, (method, kind) in runs.items()]
+
+
+def finished(run_dir: Path, kind: str) -> bool:
+    """Return whether run_dir holds a complete run; one of another policy kind is an error."""
+    summary = run_dir / 'summary.json'
+    if not (summary.is_file() and json.loads(summary.read_text()).get('complete')):
+        return False
+    policy = run_dir / 'policy.safetensors'
+    found = policy_info(policy.read_bytes()).config.kind if policy.is_file() else None
+    if found != kind:
+        raise ValueError(f'{run_dir} is a finished run of policy kind {found!r}, not {kind!r}: '
+                         'move it away or choose another --results folder')
+    return True
+
+
 def load_rows(run_dir: Path) -> list:
     """
     Return a finished run's evaluation rows, BC's level first (env_steps 0).
@@ -144,6 +192,9 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--tasks', nargs='+', default=['push'])
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
+    parser.add_argument('--policy-kinds', nargs='+', choices=POLICY_KINDS,
+                        help='policy classes (learner.policy.kind) per method (default: the '
+                        'kind of the experiment file)')
     parser.add_argument('--demos', nargs='+', type=int, default=[10])
     parser.add_argument('--seeds', nargs='+', type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument('--env-steps', type=int, default=0,
@@ -161,27 +212,29 @@ def main(argv=None) -> int:
     aggregate = {'transport': args.transport, 'cells': []}
     for task in args.tasks:
         score = normaliser(task)
+        learner = experiment_sections(task, args.overrides)['learner']
+        runs = grid_runs(args.methods, args.policy_kinds, learner)
         for demos in args.demos:
             cells = {}
-            for method in args.methods:
+            for label, method, kind in runs:
                 curves = {}
+                overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
-                    run_dir = results / task / f'd{demos}' / method / f's{seed}'
-                    summary = run_dir / 'summary.json'
-                    if summary.is_file() and json.loads(summary.read_text()).get('complete'):
+                    run_dir = results / task / f'd{demos}' / label / f's{seed}'
+                    if finished(run_dir, kind):
                         rows = load_rows(run_dir)
                     else:
-                        print(f'running {task} d{demos} {method} seed {seed} ...', flush=True)
+                        print(f'running {task} d{demos} {label} seed {seed} ...', flush=True)
                         rows = runner(task, method, demos, seed, args.env_steps, run_dir,
-                                      args.overrides)
+                                      overrides)
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
-                cells[method] = cell_summary(curves)
+                cell = cells[label] = {'policy_kind': kind, **cell_summary(curves)}
                 aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
-                                           **cells[method]})
-                print(f'{task} d{demos} {method}: BC {cells[method]["bc_median"]:.2f} -> final '
-                      f'median {cells[method]["final_median"]:.2f} (IQR '
-                      f'{cells[method]["final_q25"]:.2f}-{cells[method]["final_q75"]:.2f}), '
-                      f'highest 25th pct {cells[method]["highest_q25"]:.2f}', flush=True)
+                                           'label': label, **cell})
+                print(f'{task} d{demos} {label}: BC {cell["bc_median"]:.2f} -> final median '
+                      f'{cell["final_median"]:.2f} (IQR {cell["final_q25"]:.2f}-'
+                      f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}',
+                      flush=True)
             plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
