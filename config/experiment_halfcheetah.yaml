@@ -272,7 +272,8 @@ policy:
     control_rate_hz: 0.0
     # when received weights replace the active ones: 'tick' (before the next action) or
     # 'episode_end' (before an episode's first action); an evaluation episode keeps one version
-    # throughout. Default: tick. Read-only.
+    # throughout, and with action chunks a swap waits for the end of the running chunk. Default:
+    # tick. Read-only.
     swap_at: tick
     # collected environment steps between evaluation blocks (the first block runs at the start: the
     # BC level); collection stops exactly at each block; 0 = no evaluation. Range 0 .. 2147483647.

@@ -9,22 +9,36 @@ replay_seq already, so only later ones count again.
 
 Evaluation rows (flag EVALUATION) pass to the worker, which scores their episodes but keeps
 them out of the online replay: the spec stores them at the replay node and never uses them
-for updates, so they are not counted either.
+for updates, so they are not counted either. The online rows reach the replay as chunk
+transitions (chunk_rows: per robot and episode, csil_ros/core/chunks.py); with chunks of 1
+those are the rows' own transitions.
 """
 
 from collections import OrderedDict
 import threading
 
-from csil_ros.nodes.messages import EVALUATION, STREAM_HEADER, TERMINAL, TRUNCATED
+from csil_ros.core.chunks import ChunkAssembler, ChunkTransitions
+from csil_ros.nodes.messages import (EVALUATION, split_rows, STREAM_HEADER, TERMINAL,
+                                     TRUNCATED)
 import numpy as np
 
-SEQ, ROBOT, EPISODE, FLAGS = (STREAM_HEADER.index(name)
-                              for name in ('replay_seq', 'robot', 'episode', 'flags'))
+SEQ, ROBOT, EPISODE, STEP, FLAGS = (
+    STREAM_HEADER.index(name) for name in ('replay_seq', 'robot', 'episode', 'step', 'flags'))
 
 
 def flag_set(rows: np.ndarray, flag: int) -> np.ndarray:
     """Return the (N,) bool mask of rows whose flags column has `flag`."""
     return (rows[:, FLAGS].astype(np.int64) & flag) != 0
+
+
+def chunk_rows(assembler: ChunkAssembler, rows: np.ndarray) -> ChunkTransitions:
+    """Feed stream rows (replay_seq order) to the assembler; return the chunks they complete."""
+    _, obs, action, next_obs = split_rows(rows, assembler.obs_dim, assembler.action_dim,
+                                          STREAM_HEADER)
+    # Rows carry no environment reward (the spec); the coherent methods do not need one.
+    return assembler.add(rows[:, ROBOT], rows[:, EPISODE], rows[:, STEP], obs, action,
+                         np.zeros(len(rows)), next_obs, flag_set(rows, TERMINAL),
+                         flag_set(rows, TRUNCATED))
 
 
 class StreamTracker:

@@ -14,6 +14,10 @@ which is rewritten at every publication). It waits with its updates until the re
 has refilled the online replay up to the checkpoint's replay_seq: the online replay is not in
 the checkpoint, the replay node holds it durably.
 
+With action chunks (learner.policy.chunk H) the learner's policy emits H * d values; the
+demonstrations and the streamed rows reach it as chunk transitions (csil_ros/core/chunks.py),
+while rows, the rate limiter and the checkpoint's sizes stay per step.
+
 Nothing here imports ROS: the node passes `publish(data)` and `notify()` callables.
 """
 
@@ -27,11 +31,11 @@ import traceback
 
 from csil_ros.core import losses
 from csil_ros.core.checkpoint import save_checkpoint
+from csil_ros.core.chunks import chunk_action_dim, chunk_demonstrations, ChunkAssembler
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.serialization import policy_info
-from csil_ros.nodes.learner_stream import EpisodeScores, flag_set, StreamTracker
-from csil_ros.nodes.messages import EVALUATION, split_rows, STREAM_HEADER, TERMINAL
-import numpy as np
+from csil_ros.nodes.learner_stream import chunk_rows, EpisodeScores, flag_set, StreamTracker
+from csil_ros.nodes.messages import EVALUATION
 import torch
 
 RATE_WINDOW_S = 1.0  # updates_per_s and the learner/* scalars are refreshed this often
@@ -80,7 +84,10 @@ class LearnerWorker(threading.Thread):
         self.config, self.demos, self.settings = config, demos, settings
         self.limiter, self.publish, self.notify, self.logger = limiter, publish, notify, logger
         self.resume = resume
-        self.obs_dim, self.action_dim = demos.obs_dim, demos.action_dim
+        self.obs_dim, self.action_dim = demos.obs_dim, demos.action_dim  # per step (rows)
+        self.chunk = config.policy.chunk
+        self.chunks = ChunkAssembler(self.chunk, self.obs_dim, self.action_dim,
+                                     config.finetune.discount)
         counted = int(resume['node']['replay_seq']) if resume else 0
         self.tracker = StreamTracker(limiter, self._inbox_rows_append, counted)
         self.scores = EpisodeScores(self.obs_dim, self.action_dim)
@@ -113,7 +120,8 @@ class LearnerWorker(threading.Thread):
         try:
             from torch.utils.tensorboard import SummaryWriter  # slow import, off the main path
             self.writer = SummaryWriter(str(self.settings.paths['tensorboard']))
-            self.learner = Learner(self.obs_dim, self.action_dim, self.config, self.demos)
+            self.learner = Learner(self.obs_dim, chunk_action_dim(self.action_dim, self.chunk),
+                                   self.config, chunk_demonstrations(self.demos, self.chunk))
             if self.resume:
                 self._resume()
             else:
@@ -175,6 +183,9 @@ class LearnerWorker(threading.Thread):
             raise ValueError(f'the checkpoint is for sizes ({node["obs_dim"]}, '
                              f'{node["action_dim"]}), the demonstrations have '
                              f'({self.obs_dim}, {self.action_dim})')
+        if int(node.get('chunk', 1)) != self.chunk:
+            raise ValueError(f'the checkpoint is for action chunks of {node.get("chunk", 1)}, '
+                             f'the config has policy.chunk {self.chunk}')
         self.learner.load_state_dict(self.resume['learner'])
         self._pretrained = True
         self.logger.info(f'resumed at update {self.learner.counters["updates"]}, '
@@ -212,11 +223,10 @@ class LearnerWorker(threading.Thread):
         while self._rows:
             rows = self._rows.popleft()
             online = rows[~flag_set(rows, EVALUATION)]
-            if len(online):
-                _, obs, action, next_obs = split_rows(online, self.obs_dim, self.action_dim,
-                                                      STREAM_HEADER)
-                self.learner.online_replay.add(obs, action, np.zeros(len(online)), next_obs,
-                                               flag_set(online, TERMINAL))
+            chunks = chunk_rows(self.chunks, online)
+            if len(chunks):
+                self.learner.online_replay.add(chunks.observation, chunks.action, chunks.reward,
+                                               chunks.next_observation, chunks.terminal)
             for key, obs, action in self.scores.add_rows(rows):
                 self._score(key, obs, action)
         self.buffer_size = len(self.learner.online_replay)
@@ -232,6 +242,12 @@ class LearnerWorker(threading.Thread):
         model = self.learner.nets.reward_model
         if not self.learner.coherent or model is None:
             return
+        if self.chunk > 1:  # the episode's chunks as executed from its start, whole ones
+            whole = len(obs) // self.chunk
+            obs, action = obs[:whole * self.chunk:self.chunk], action[:whole * self.chunk]
+            action = action.reshape(whole, -1)
+            if not whole:
+                return
         device, s = self.learner.device, self.learner.settings
         log_q = model(torch.as_tensor(obs, dtype=torch.float32, device=device)).log_prob(
             torch.as_tensor(action, dtype=torch.float32, device=device))
@@ -277,6 +293,7 @@ class LearnerWorker(threading.Thread):
     def _checkpoint(self):
         counts = self.tracker.snapshot()
         node = {'weights_version': self.weights_version, 'method': self.config.method,
-                'obs_dim': self.obs_dim, 'action_dim': self.action_dim, **counts}
+                'obs_dim': self.obs_dim, 'action_dim': self.action_dim, 'chunk': self.chunk,
+                **counts}
         save_checkpoint(self.settings.paths['checkpoint'],
                         {'learner': self.learner.state_dict(), 'node': node})

@@ -19,7 +19,9 @@ Weights arrive latched on /csil/policy_weights and are parsed on their own threa
 path only swaps a reference at the safe point (``swap_at``). Bytes that do not parse, another
 architecture, NaN/inf, or a version not newer than the active one are refused and counted; the
 last good policy stays. Until the first weights arrive no command is sent. Collection episodes
-sample the policy, evaluation episodes use its mode tanh(loc).
+sample the policy, evaluation episodes use its mode tanh(loc). Weights with an action chunk H
+are called once per H actions, sent open loop, and swapped only at a chunk boundary
+(csil_ros/nodes/chunks.py).
 
 No command is ever computed from a bad observation (NaN/inf, or not fitting the contract) or a
 stale one: the robot gets the safe behaviour instead (``safe_behaviour``: hold, fixed, silent;
@@ -46,6 +48,7 @@ import sys
 import time
 
 from csil_ros.contract import compile_contract, ContractError, load_contract
+from csil_ros.nodes.chunks import ChunkExecutor
 from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
                                      EvaluationSchedule, StampedObservations)
 from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
@@ -102,6 +105,7 @@ class PolicyNode(Node):
         self.label = command_label(contract)
         self.guard = CommandGuard(contract.bounds, p['safe_behaviour'], p['safe_command'],
                                   p['max_command_change'])
+        self.chunks = ChunkExecutor(self.action_dim)  # the running action chunk
         self.assembler = StampedObservations(self.compiled)
         self.tracker = EpisodeTracker(
             p['robot_id'], EvaluationSchedule(p['eval_every_steps'], p['eval_episodes'],
@@ -261,6 +265,7 @@ class PolicyNode(Node):
         if command is not None:
             self._command.publish(command_message(command, self.label))
         self._answered_at = time.monotonic()
+        self.chunks.flush('safe_behaviour')
         self.tracker.interrupt()
         self._flush()
 
@@ -274,14 +279,14 @@ class PolicyNode(Node):
                 and self.tracker.collected >= self._accept_until / self.p['pace_robots']):
             self._waited = True  # kept; the next learner status tries again
             return
+        if decision.first:
+            self.chunks.flush('episode_start')
         self._swap(decision)
         if self.policy is None:
             return
         start = time.perf_counter()
-        with torch.no_grad():
-            distribution = self.policy(torch.from_numpy(self._observation)[None])
-            action = (distribution.mode() if decision.mode == EVALUATE
-                      else distribution.rsample(self.generator))[0].numpy()
+        action, called = self.chunks.next_action(self.policy, self._observation,
+                                                 decision.mode == EVALUATE, self.generator)
         computed = time.perf_counter()
         physical, executed = self.guard.command(action)
         if physical is None:
@@ -291,7 +296,8 @@ class PolicyNode(Node):
             return
         self._command.publish(command_message(physical, self.label))
         self._answered_at = time.monotonic()
-        self._inference.append(computed - start)
+        if called:  # the later actions of a chunk need no inference
+            self._inference.append(computed - start)
         if not self._waited:
             self._latency.append(time.monotonic() - self._observed_at)
         self.counts['commands'] += 1
@@ -300,8 +306,9 @@ class PolicyNode(Node):
 
     def _swap(self, decision):
         """Make parsed weights active if this is a safe point for them."""
-        safe = (self.policy is None or not decision.record or decision.first
-                or (self.p['swap_at'] == 'tick' and decision.mode == COLLECT))
+        safe = self.chunks.boundary and (  # one weights version per action chunk
+            self.policy is None or not decision.record or decision.first
+            or (self.p['swap_at'] == 'tick' and decision.mode == COLLECT))
         candidate = self.weights.take() if safe else None
         if candidate is None:
             return
@@ -353,6 +360,7 @@ class PolicyNode(Node):
         if kind == spec.start_value:
             self.tracker.start(number)
         elif kind == spec.end_value:
+            self.chunks.flush('episode_end')
             self.tracker.end(number, steps, bool(fields.get(spec.terminal_key)), fields)
         if self.tracker.counts['resyncs'] > self._resyncs:
             self._resyncs = self.tracker.counts['resyncs']
@@ -418,6 +426,7 @@ class PolicyNode(Node):
             'late_end_events': tracker.counts['late_end_events'],
             'late_end_mislabelled': tracker.counts['late_end_mislabelled'],
             'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
+            **self.chunks.diagnostics(),
             'done': done, **self._outbox_rows.diagnostics()}
         trouble = []
         if self._stale:

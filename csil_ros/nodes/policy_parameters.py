@@ -16,7 +16,8 @@ PARAMETERS = {
                         (0.0, 1000.0), True),
     'swap_at': ('tick', "when received weights replace the active ones: 'tick' (before the "
                 "next action) or 'episode_end' (before an episode's first action); an "
-                'evaluation episode keeps one version throughout', None, True),
+                'evaluation episode keeps one version throughout, and with action chunks a '
+                'swap waits for the end of the running chunk', None, True),
     'eval_every_steps': (0, 'collected environment steps between evaluation blocks (the first '
                          'block runs at the start: the BC level); collection stops exactly at '
                          'each block; 0 = no evaluation', (0, 2**31 - 1), True),

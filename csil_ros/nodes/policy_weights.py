@@ -70,10 +70,11 @@ class WeightsReceiver:
                     architecture = self._architecture
                 if info.version <= newest:
                     raise PolicyFormatError(f'version {info.version} is not newer than {newest}')
-                if (info.obs_dim, info.action_dim) != (self.obs_dim, self.action_dim):
+                if (info.obs_dim, info.step_action_dim) != (self.obs_dim, self.action_dim):
                     raise PolicyFormatError(
-                        f'a policy for {info.obs_dim}-d observations and {info.action_dim}-d '
-                        f'actions; the contract has {self.obs_dim} and {self.action_dim}')
+                        f'a policy for {info.obs_dim}-d observations and '
+                        f'{info.step_action_dim}-d actions (chunks of {info.chunk}); the '
+                        f'contract has {self.obs_dim} and {self.action_dim}')
                 policy, info = policy_from_bytes(data, architecture)
             except PolicyFormatError as err:
                 self.refuse(err)
