@@ -34,7 +34,7 @@ ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LO
            'OMP_NUM_THREADS': '1'}
 OBS_DIM, ACTION_DIM = 16, 3  # push
 COLLECT_STEPS = 1500  # the policy node's max_env_steps: its transitions are seqs 0..1499
-KILL_AT = 300  # stored rows when the replay node is killed
+KILL_AT = 200  # stored rows when the replay node is killed
 
 
 class FakePublisher:
@@ -227,7 +227,8 @@ def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
         processes['replay'].process.kill()
         assert processes['replay'].process.wait(timeout=10.0) == -signal.SIGKILL
         assert client.policy.get('done') == 'False'  # killed mid-stream
-        client.spin_until(lambda: False, 1.0)  # the policy node goes on publishing
+        # Restarted at once: it takes seconds to come up, and until DDS notices the death the
+        # policy node goes on publishing to the dead reader.
         processes['replay'] = NodeProcess('csil_ros.nodes.replay_node', *replay_parameters)
 
         def settled():
