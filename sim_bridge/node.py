@@ -29,6 +29,7 @@ import argparse
 import sys
 import time
 
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -247,9 +248,10 @@ def main(argv=None):
         prog='sim_bridge', description=__doc__.strip().splitlines()[0],
         epilog=_parameter_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
-    try:
-        node = SimBridgeNode()
+    try:  # a refused start destroys its half-made node first (startup.py) and exits at once
+        node = construct(SimBridgeNode)
     except (ValueError, ParameterException) as err:  # a bad parameter value or task name
         print(f'sim_bridge: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()

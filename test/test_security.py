@@ -11,8 +11,11 @@ test_policy_safety.py; the runner's arguments without a shell in test_experiment
 import os
 from pathlib import Path
 import pickle
+import shutil
+import signal
 import subprocess
 import sys
+import time
 
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.data import DemonstrationSet
@@ -29,7 +32,8 @@ import torch
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-ROS_ENV = {'ROS_DOMAIN_ID': str(40 + os.getpid() % 10),
+# 10 .. 14: apart from the other node tests' domains (test_replay_crash_recovery has 40 .. 49)
+ROS_ENV = {'ROS_DOMAIN_ID': str(10 + os.getpid() % 5),
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'OMP_NUM_THREADS': '1'}
 
 
@@ -86,6 +90,44 @@ def _learner(run_dir, **parameters):
         stderr=subprocess.STDOUT, text=True)
 
 
+def _stacks(process) -> str:
+    """Return the output of a process that has not exited, with its stacks; kill it."""
+    native = 'none: gdb is not installed here'
+    if shutil.which('gdb'):  # a hang in the middleware's teardown has no Python frames
+        try:
+            gdb = subprocess.run(['gdb', '-p', str(process.pid), '-batch', '-iex',
+                                  'set auto-load python-scripts off', '-ex',
+                                  'thread apply all bt'], stdin=subprocess.DEVNULL,
+                                 capture_output=True, text=True, timeout=120)
+            native = gdb.stdout + gdb.stderr
+        except subprocess.TimeoutExpired:
+            native = 'none: gdb took over 120 s'
+    process.send_signal(signal.SIGUSR1)  # csil_ros/nodes/startup.py: every Python thread
+    time.sleep(2.0)
+    process.kill()
+    return (f'{process.communicate()[0]}\n(the Python stacks from SIGUSR1 are just above)\n'
+            f'native stacks:\n{native}')
+
+
+def _outputs_when_exited(processes, timeout) -> list:
+    """Return each process's output once all have exited; fail with every one's at timeout."""
+    deadline = time.monotonic() + timeout
+    outputs = []
+    for process in processes:
+        try:  # at least a second each: communicate(timeout=0) would not read an exited one
+            outputs.append(process.communicate(
+                timeout=max(1.0, deadline - time.monotonic()))[0])
+        except subprocess.TimeoutExpired:
+            outputs.append(None)
+    if None not in outputs:
+        return outputs
+    pytest.fail('\n\n'.join(
+        f'{" ".join(process.args)} had not exited after {timeout:g} s:\n{_stacks(process)}'
+        if output is None else
+        f'{" ".join(process.args)} exited {process.returncode}:\n{output}'
+        for process, output in zip(processes, outputs)), pytrace=False)
+
+
 def test_the_learner_refuses_a_pickle_as_pretrained_policy_or_checkpoint(marker, tmp_path):
     policy = tmp_path / 'pretrained.safetensors'
     policy.write_bytes(pickle_payload(marker))
@@ -94,7 +136,7 @@ def test_the_learner_refuses_a_pickle_as_pretrained_policy_or_checkpoint(marker,
     torch.save({'node': MarkerPayload(marker)}, resumed / 'checkpoint.pt')
     processes = [_learner(tmp_path / 'fresh', pretrained_policy=str(policy)),
                  _learner(resumed)]
-    outputs = [process.communicate(timeout=120)[0] for process in processes]
+    outputs = _outputs_when_exited(processes, timeout=120.0)
     assert [process.returncode for process in processes] == [1, 1], outputs
     assert (f'learner: error: pretrained_policy {policy}: policy data is a Python pickle, '
             'not safetensors') in outputs[0]

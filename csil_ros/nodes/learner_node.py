@@ -38,6 +38,7 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTR
                                      rows_from_message, STATUS_QOS, STREAM_HEADER, STREAM_QOS,
                                      WEIGHTS_TOPIC)
 from csil_ros.nodes.parameters import declare, help_text
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -267,18 +268,23 @@ def main(argv=None):
         epilog=help_text(PARAMETERS, 'learner'),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
-    # Our own handlers: a signal only sets the event, so the worker is stopped and the final
-    # checkpoint written while the context (and the weights publisher) still works.
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        node = LearnerNode()
+    try:  # a refused start destroys its half-made node first (startup.py) and exits at once
+        node = construct(LearnerNode)
     except (ValueError, OSError, ParameterException, RuntimeError) as err:
         print(f'learner: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()
         return 1
+    except KeyboardInterrupt:  # no worker yet: nothing to save
+        rclpy.try_shutdown()
+        return 0
+    # Our own handlers from here: a signal only sets the event, so the worker is stopped and
+    # the final checkpoint written while the context (and the weights publisher) still works.
+    # Not before: a start that hangs, or a refused one still tearing down, would ignore both.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:

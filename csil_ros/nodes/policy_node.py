@@ -64,6 +64,7 @@ from csil_ros.nodes.policy_contract import check_contract, command_label, messag
 from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
 from csil_ros.nodes.policy_weights import WeightsReceiver
 from csil_ros.nodes.safety import CommandGuard
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import rclpy
@@ -462,9 +463,10 @@ def main(argv=None):
         epilog=help_text(PARAMETERS, 'policy'),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
-    try:
-        node = PolicyNode()
+    try:  # a refused start destroys its half-made node first (startup.py) and exits at once
+        node = construct(PolicyNode)
     except (ValueError, OSError, ContractError, ParameterException) as err:
         print(f'policy: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()

@@ -32,6 +32,7 @@ from csil_ros.importer.reader import BagError
 from csil_ros.nodes import messages
 from csil_ros.nodes.parameters import declare, descriptor, help_text
 from csil_ros.nodes.paths import config_file, data_path, package_roots
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
 from csil_ros.store import StoreCorruption, StoreError, TransitionStore, valid_ids
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -344,9 +345,10 @@ def main(argv=None):
         epilog=help_text(PARAMETERS, NODE_NAME),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
-    try:
-        node = ReplayNode()
+    try:  # a refused start destroys its half-made node first (startup.py) and exits at once
+        node = construct(ReplayNode)
     except (ValueError, OSError, ParameterException, ContractError, BagError, ImportFailed,
             StoreError, StoreCorruption) as err:
         print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
