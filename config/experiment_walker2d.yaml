@@ -239,6 +239,10 @@ learner:
       # gamma E[V(next state)] and the actor adds the reward model coherent reward differentiated
       # through the action. Default: false. Read-only.
       reward_in_q: false
+      # deviation from the reference (0 = reference: none): the largest gradient norm of a reward
+      # model refinement step, for non-stationary reward models (mlp, flow_mlp). Range 0.0 ..
+      # 1000000000.0. Default: 0.0. Read-only.
+      reward_grad_clip: 0.0
       # initial entropy temperature of SQIL and SAC, unitless. Range 1e-09 .. 1000.0. Default: 0.1.
       # Read-only.
       entropy_init: 0.1

@@ -1,6 +1,7 @@
 """Learner behaviour: determinism, checkpoint round trips, phases, episode ends, baselines."""
 
-from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, ready_learner, small_config
+from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready_learner,
+                           small_config)
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from csil_ros.core.config import LearnerConfig, METHODS
 from csil_ros.core.learning import Learner, metrics_to_floats
@@ -76,6 +77,22 @@ def test_reference_is_frozen_and_reward_model_refined():
     assert all(torch.equal(v, learner.nets.reference.state_dict()[k]) for k, v in ref.items())
     assert not all(torch.equal(v, learner.nets.reward_model.state_dict()[k])
                    for k, v in reward.items())
+
+
+def test_reward_grad_clip_bounds_each_refinement_step():
+    # finetune.reward_grad_clip: the reward model's step uses a gradient of norm <= the clip.
+    config = small_config('csil')
+    config.finetune.reward_grad_clip = 1e-3
+    learner = Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+    learner.pretrain_policy(progress=False)
+    learner.start_finetuning()
+    learner.pretrain_critic(progress=False)
+    fill_online(learner)
+    metrics = learner.update()
+    assert float(metrics['reward_grad_norm']) > 1e-3  # the clip acted on this step
+    used = torch.cat([p.grad.flatten() for p in learner.nets.reward_model.parameters()])
+    assert 0.0 < used.norm().item() <= 1e-3 * (1.0 + 1e-5)
+    assert 'reward_grad_norm' not in ready_learner('csil').update()  # default 0: the reference
 
 
 def test_no_refine_ablation_keeps_the_reward_model_fixed():

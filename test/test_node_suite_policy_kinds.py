@@ -7,7 +7,9 @@ policy, publishes it, pretrains the critic and finetunes it with CSIL; the polic
 each version from the weights topic and hot-swaps it while collecting. Budgets are cut to
 seconds (a few dozen pretraining steps on small batches, 300 collected steps, a quarter update
 per transition); the checks are about the policy class reaching and working in every node, not
-about learning.
+about learning. flow_mlp's reward model refinement runs with finetune.reward_grad_clip: after
+so short a BC its MLP latent (like the MLP policy's) reached NaN within a dozen updates in half
+the runs without it; the other kinds ran 250 updates without it in every run (offline, 4-6 seeds).
 """
 
 import json
@@ -24,6 +26,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 50 + os.getpid() % 10  # apart from the other node tests' domains
 KINDS = ('flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
+CLIPPED = {'flow_mlp': 10.0}  # kind -> finetune.reward_grad_clip
 PRETRAIN_STEPS = 30
 COLLECTED, EVAL_BLOCKS, EPISODE_STEPS = 300, 2, 100  # push episodes are 100 steps
 TINY = {
@@ -40,7 +43,10 @@ ACTIVE = re.compile(r'weights version (\d+) \(learner step (\d+)\) active')
 
 def _params_file(tmp_path, kind):
     raw = yaml.safe_load((REPO / 'config' / 'experiment_push.yaml').read_text())
-    changes = {**TINY, 'learner': {**TINY['learner'], 'policy': {'kind': kind}}}
+    learner = {**TINY['learner'], 'policy': {'kind': kind}}
+    if kind in CLIPPED:
+        learner['finetune'] = {'reward_grad_clip': CLIPPED[kind]}
+    changes = {**TINY, 'learner': learner}
     for section, values in changes.items():
         params = raw[section]['ros__parameters']
         for key, value in values.items():

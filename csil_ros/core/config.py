@@ -117,6 +117,10 @@ class FinetuneConfig:
     # the actor maximises r(s, a) + C(s, a) with r the reward model's coherent reward, whose
     # sharp action dependence (pi_BC std ~0.03 on push) a critic learnt from samples misses.
     reward_in_q: bool = False
+    # Deviation option (0 = reference: none): the largest global gradient norm of the reward
+    # model in a refinement step. Non-stationary reward models (mlp, flow_mlp) refined after a
+    # 30-step BC reached NaN within a dozen updates in 6 of 12 runs; with 10, none in 250.
+    reward_grad_clip: float = 0.0
     # SQIL / SAC temperature, tuned to a target entropy of -d (SAC's default); CSIL uses beta.
     entropy_init: float = 0.1
     entropy_learning_rate: float = 3e-4

@@ -55,6 +55,7 @@ class UpdateSettings:
     # CSIL option: the critic learns only the continuation C(s, a) = gamma E[V(s')] and
     # Q = r(s, a) + C(s, a) adds the reward model's known reward (FinetuneConfig.reward_in_q).
     reward_in_q: bool = False
+    reward_grad_clip: float = 0.0  # FinetuneConfig.reward_grad_clip; 0: none (reference)
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -200,6 +201,9 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
     for opt in active:
         opt.zero_grad(set_to_none=True)
     total.backward()
+    if coherent and s.refine_reward and s.reward_grad_clip > 0:
+        metrics['reward_grad_norm'] = nn.utils.clip_grad_norm_(
+            nets.reward_model.parameters(), s.reward_grad_clip).detach()
     for opt in active:
         opt.step()
     polyak_update(nets.target_critic, nets.critic, s.tau)

@@ -84,6 +84,10 @@ FIELD_DOCS = {
                              'learns only the continuation gamma E[V(next state)] and the '
                              'actor adds the reward model coherent reward differentiated '
                              'through the action', None),
+    'finetune.reward_grad_clip': ('deviation from the reference (0 = reference: none): the '
+                                  'largest gradient norm of a reward model refinement step, '
+                                  'for non-stationary reward models (mlp, flow_mlp)',
+                                  (0.0, 1e9)),
     'finetune.entropy_init': ('initial entropy temperature of SQIL and SAC, unitless',
                               (1e-9, 1e3)),
     'finetune.entropy_learning_rate': ('Adam learning rate of the SQIL/SAC temperature, per '
