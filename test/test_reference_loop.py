@@ -82,3 +82,14 @@ def test_exploration_scale_multiplies_the_pre_tanh_spread_of_online_actions(tmp_
         spreads[scale] = (pre_tanh - dist.loc.numpy()).std(0) / dist.scale.numpy()
     assert np.allclose(spreads[1.0], 1.0, atol=0.15)
     assert np.allclose(spreads[2.0], 2.0, atol=0.3)
+
+
+def test_online_transitions_carry_the_task_reward_that_sac_learns_from(tmp_path):
+    config = load_config(_config(tmp_path, 'sac'), {'task': 'push', 'demo_episodes': 2,
+                                                    'threads': 1, 'env_steps': 40})
+    run = ReferenceRun(config, tmp_path, progress=False)
+    run.pretrain()
+    run.train()
+    stored = run.learner.online_replay.sample(32, torch.Generator().manual_seed(0)).reward
+    # Push's shaped reward is negative distance terms, never exactly 0 (0.0 was stored before).
+    assert stored.abs().min() > 0

@@ -109,7 +109,8 @@ class ReferenceRun:
         chunk = config.learner.policy.chunk
         self.learner = Learner(obs_dim, chunk_action_dim(action_dim, chunk), config.learner,
                                chunk_demonstrations(self.demos, chunk))
-        # Online steps -> chunk transitions (rewards are not used by the coherent methods).
+        # Online steps -> chunk transitions. The task reward is stored for SAC only: the
+        # coherent methods compute theirs from the reward model, SQIL's is 1/0 by origin.
         self.chunks = ChunkAssembler(chunk, obs_dim, action_dim, config.learner.finetune.discount)
         self.actions = ActionQueue(action_dim)  # the running chunk of the collecting policy
         self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
@@ -167,9 +168,9 @@ class ReferenceRun:
             action = self.actions.pop()
             if action is None:
                 action = self.actions.start(self._explore(obs))
-            next_obs, _, terminated, truncated, _ = self.env.step(action)
-            chunks = self.chunks.add([0], [episode], [step], [obs], [action], [0.0], [next_obs],
-                                     [terminated], [truncated])
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            chunks = self.chunks.add([0], [episode], [step], [obs], [action], [reward],
+                                     [next_obs], [terminated], [truncated])
             if len(chunks):
                 self.learner.online_replay.add(chunks.observation, chunks.action, chunks.reward,
                                                chunks.next_observation, chunks.terminal)
