@@ -10,16 +10,12 @@ import json
 import os
 from pathlib import Path
 import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
@@ -34,52 +30,27 @@ def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-class BridgeProcess:
+class BridgeProcess(NodeProcess):
     """`python -m sim_bridge.node` with the given -p parameters, output to a temporary file."""
 
     config = REPO / 'config' / 'sim_bridge.yaml'  # the defaults, as a user would pass them
 
-    def __init__(self, *parameters):
-        """Start the node process on the test domain."""
-        self.log = tempfile.TemporaryFile(mode='w+')
-        command = [sys.executable, '-m', 'sim_bridge.node', '--ros-args', '--params-file',
-                   str(self.config)]
-        for parameter in parameters:
-            command += ['-p', parameter]
-        self.process = subprocess.Popen(
-            command, cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=self.log,
-            stderr=subprocess.STDOUT)
-
-    def output(self):
-        """Return what the process printed so far."""
-        self.log.seek(0)
-        return self.log.read()
+    def __init__(self, *parameters, ros_env=ROS_ENV):
+        """Start the node process on the test domain (or the domain of ``ros_env``)."""
+        super().__init__('sim_bridge.node', ['--params-file', str(self.config),
+                                             *ros_parameters(*parameters)], ros_env)
 
     def stop(self, sig=signal.SIGINT, timeout=15.0):
         """Send ``sig``, wait for the exit (kill after ``timeout``); return (code, output)."""
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-        try:
-            code = self.process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(timeout=10)
-            code = None  # it had to be killed
-        return code, self.output()
+        return super().stop(sig, timeout), self.output()
 
 
-class Client:
+class Client(RosClient):
     """A plain rclpy node in its own context: records what the bridge publishes."""
 
     def __init__(self):
         """Create the node, its subscriptions, command publisher and reset client."""
-        self._saved = {key: os.environ.get(key) for key in ROS_ENV}
-        os.environ.update(ROS_ENV)  # read by the middleware when the context starts
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = rclpy.create_node('bridge_test_client', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__('bridge_test_client', ROS_ENV)
         qos = QoSProfile(depth=200)  # reliable, volatile: every message, nothing stale
         self.joints, self.events, self.pucks, self.goals, self.diagnostics = [], [], [], [], []
         node = self.node
@@ -90,23 +61,9 @@ class Client:
                                  lambda msg: self.events.append(json.loads(msg.data)), qos)
         node.create_subscription(
             DiagnosticArray, '/diagnostics', lambda msg: self.diagnostics.append(
-                (time.monotonic(), {kv.key: kv.value for kv in msg.status[0].values},
-                 msg.status[0].level)), qos)
+                (time.monotonic(), status_values(msg.status[0]), msg.status[0].level)), qos)
         self.command = node.create_publisher(Float64MultiArray, 'command', qos)
         self.reset_client = node.create_client(Trigger, 'reset')
-
-    def spin_until(self, predicate, timeout=10.0):
-        """Process callbacks until ``predicate()`` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
-    def spin_for(self, seconds):
-        """Process callbacks for ``seconds``."""
-        self.spin_until(lambda: False, timeout=seconds)
 
     def connect(self, timeout=30.0):
         """Wait until the bridge and this client see each other and an observation arrived."""
@@ -143,17 +100,6 @@ class Client:
         assert self.spin_until(lambda: self.diagnostics and self.diagnostics[-1][0] > since,
                                timeout), 'no /diagnostics'
         return self.diagnostics[-1][1]
-
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        for key, value in self._saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 @contextlib.contextmanager

@@ -7,11 +7,6 @@ over real DDS on a lockstep bridge sending H commands per policy call.
 
 import logging
 import os
-from pathlib import Path
-import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 import bridge_fixtures
@@ -30,15 +25,12 @@ from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS, row
                                      split_rows, STREAM_QOS, transition_row, TRANSITIONS_TOPIC,
                                      TRUNCATED, WEIGHTS_TOPIC)
 from csil_ros.nodes.safety import CommandGuard
-from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, stop_all
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 190 + os.getpid() % 40
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -141,52 +133,26 @@ def test_learner_worker_learns_chunks_from_interleaved_robots(tmp_path):
                                action[:CHUNK].reshape(-1), rtol=0, atol=1e-6)
 
 
-class _Client:
+class _Client(RosClient):
     """Publishes weights; records transition rows and the policy node's /diagnostics."""
 
     def __init__(self):
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = rclpy.create_node('chunk_test_client', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.rows, self.diagnostics = [], {}
+        super().__init__('chunk_test_client', ROS_ENV)
+        self.rows = []
         self.node.create_subscription(
             Float64MultiArray, TRANSITIONS_TOPIC,
             lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
             STREAM_QOS)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
+        self.keep_diagnostics()
         self.weights = self.node.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
-
-    def _on_diagnostics(self, msg):
-        for status in msg.status:
-            self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
-
-    def spin_until(self, predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 def test_policy_node_executes_chunks_open_loop_and_swaps_at_chunk_boundaries():
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID', str(DOMAIN_ID))
-        bridge = BridgeProcess('mode:=lockstep', 'seed:=5')
-    log = tempfile.TemporaryFile(mode='w+')
-    policy_node = subprocess.Popen(
-        [sys.executable, '-m', 'csil_ros.nodes.policy_node', '--ros-args', '-p', 'robot_id:=0',
-         '-p', 'eval_every_steps:=1000000', '-p', 'eval_episodes:=2', '-p',
-         'stale_observation_timeout_s:=5.0', '-p', 'diagnostics_period_s:=0.2'],
-        cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=log, stderr=subprocess.STDOUT)
+    bridge = BridgeProcess('mode:=lockstep', 'seed:=5', ros_env={
+        **bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID': str(DOMAIN_ID)})
+    policy_node = NodeProcess('csil_ros.nodes.policy_node', ros_parameters(
+        'robot_id:=0', 'eval_every_steps:=1000000', 'eval_episodes:=2',
+        'stale_observation_timeout_s:=5.0', 'diagnostics_period_s:=0.2'), ROS_ENV)
     client = _Client()
     try:
         policies = {v: chunk_policy(v) for v in (1, 2, 3, 4)}
@@ -203,11 +169,8 @@ def test_policy_node_executes_chunks_open_loop_and_swaps_at_chunk_boundaries():
         values = client.diagnostics[name]
     finally:
         client.close()
-        for process in (policy_node, bridge.process):
-            process.send_signal(signal.SIGINT)
-        codes = [process.wait(timeout=20.0) for process in (policy_node, bridge.process)]
-        log.seek(0)
-        output = log.read()
+        codes = list(stop_all({'policy': policy_node, 'bridge': bridge}, timeout=20.0).values())
+        output = policy_node.output()
     assert codes == [0, 0] and 'Traceback' not in output, output
     first_copy = {int(row[1]): row for row in reversed(client.rows)}  # by seq, in case resent
     rows = np.stack([first_copy[seq] for seq in sorted(first_copy)])

@@ -10,9 +10,6 @@ import json
 import os
 from pathlib import Path
 import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 from csil_ros.core.checkpoint import load_checkpoint
@@ -34,12 +31,10 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTR
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 190 + os.getpid() % 40
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -82,7 +77,7 @@ def stream_rows(first_seq, count, evaluation_episode=None):
     return np.stack(rows)
 
 
-class LearnerProcess:
+class LearnerProcess(NodeProcess):
     """`python -m csil_ros.nodes.learner_node` with a params file, output to a temporary file."""
 
     def __init__(self, run_dir, **overrides):
@@ -90,32 +85,17 @@ class LearnerProcess:
         values = {**TINY, 'run_dir': str(run_dir), **overrides}
         self.params = Path(run_dir).with_suffix('.params.yaml')
         self.params.write_text(yaml.safe_dump({'learner': {'ros__parameters': values}}))
-        self.log = tempfile.TemporaryFile(mode='w+')
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', 'csil_ros.nodes.learner_node', '--ros-args',
-             '--params-file', str(self.params)],
-            cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=self.log, stderr=subprocess.STDOUT)
-
-    def output(self):
-        """Return what the process printed so far."""
-        self.log.seek(0)
-        return self.log.read()
+        super().__init__('csil_ros.nodes.learner_node', ['--params-file', str(self.params)],
+                         ROS_ENV)
 
     def stop(self, sig=signal.SIGINT, timeout=15.0):
         """Send `sig`, wait for the exit (kill after `timeout`); return (code, seconds, output)."""
         start = time.monotonic()
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-        try:
-            code = self.process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(timeout=10)
-            code = None
+        code = super().stop(sig, timeout)
         return code, time.monotonic() - start, self.output()
 
 
-class ReplayStandIn:
+class ReplayStandIn(RosClient):
     """
     A plain rclpy node playing the replay node: demonstrations, stream, request answers.
 
@@ -123,15 +103,11 @@ class ReplayStandIn:
     real replay node.
     """
 
+    spin_timeout = 20.0
+
     def __init__(self, demos_path):
         """Publish the demonstrations latched, answer requests; record what the learner says."""
-        self._saved = {key: os.environ.get(key) for key in ROS_ENV}
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = rclpy.create_node('replay_stand_in', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__('replay_stand_in', ROS_ENV)
         self.store = np.zeros((0, len(STREAM_HEADER) + 2 * OBS_DIM + ACTION_DIM))
         self.weights, self.status, self.requests, self.diagnostics = [], [], [], []
         node = self.node
@@ -147,7 +123,7 @@ class ReplayStandIn:
         if demos_path is not None:  # else the real replay node answers
             node.create_subscription(String, REPLAY_REQUEST_TOPIC, self._on_request, STATUS_QOS)
         node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda msg: [
-            self.diagnostics.append({kv.key: kv.value for kv in status.values})
+            self.diagnostics.append(status_values(status))
             for status in msg.status if status.name.startswith('learner')], DIAGNOSTICS_QOS)
         self.episodes = node.create_publisher(String, 'policy/episodes', STATUS_QOS)
 
@@ -176,29 +152,9 @@ class ReplayStandIn:
         if publish:
             self._send(rows)
 
-    def spin_until(self, predicate, timeout=20.0):
-        """Process callbacks until `predicate()` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
     def latest(self, key, default=None):
         """Return the newest status value of `key`."""
         return self.status[-1][key] if self.status else default
-
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        for key, value in self._saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 @pytest.fixture
@@ -347,12 +303,9 @@ def test_a_learner_killed_mid_finetune_resumes_above_every_version(stand_in, tmp
 
 def test_with_the_real_replay_node(tmp_path):
     demonstrations().save(tmp_path / 'demos.safetensors')
-    log = tempfile.TemporaryFile(mode='w+')
-    replay = subprocess.Popen(
-        [sys.executable, '-m', 'csil_ros.nodes.replay_node', '--ros-args',
-         '-p', f'store_dir:={tmp_path / "store"}',
-         '-p', f'demonstrations:={tmp_path / "demos.safetensors"}'],
-        cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=log, stderr=subprocess.STDOUT)
+    replay = NodeProcess('csil_ros.nodes.replay_node', ros_parameters(
+        f'store_dir:={tmp_path / "store"}', f'demonstrations:={tmp_path / "demos.safetensors"}'),
+        ROS_ENV)
     robot = ReplayStandIn(None)  # only its status and weights subscriptions, plus:
     transitions = robot.node.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC, STREAM_QOS)
     rows = stream_rows(1, 120)[:, 1:]  # transition rows of robot 0, seq 0..119
@@ -378,14 +331,8 @@ def test_with_the_real_replay_node(tmp_path):
         if learner is not None:
             learner.stop()
         robot.close()
-        replay.send_signal(signal.SIGINT)
-        try:
-            replay_code = replay.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            replay.kill()
-            replay_code = replay.wait(timeout=10)
-    log.seek(0)
-    assert replay_code == 0, log.read()
+        replay_code = replay.stop()
+    assert replay_code == 0, replay.output()
 
 
 def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):

@@ -9,11 +9,6 @@ episode reports and /diagnostics like the replay node and the experiment runner 
 
 import json
 import os
-from pathlib import Path
-import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 import bridge_fixtures
@@ -25,16 +20,13 @@ from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS,
                                      LEARNER_STATUS_TOPIC, rows_from_message, split_rows,
                                      STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, TRUNCATED,
                                      WEIGHTS_TOPIC)
-from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values, stop_all
 from sim_bridge.tasks import make_task
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 150 + os.getpid() % 40
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -56,42 +48,24 @@ def weights(version, seed=None, nan=False, obs_dim=OBS_DIM, config=PolicyConfig(
     return policy_to_bytes(policy, version, step=10 * version)
 
 
-class NodeProcess:
-    """`python -m <module> --ros-args ...` on this module's domain, output to a temporary file."""
-
-    def __init__(self, module, *arguments):
-        """Start the process."""
-        self.log = tempfile.TemporaryFile(mode='w+')
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', module, '--ros-args', *arguments], cwd=REPO,
-            env={**os.environ, **ROS_ENV}, stdout=self.log, stderr=subprocess.STDOUT)
-
-    output = BridgeProcess.output
-
-
 def policy_process(*parameters, namespace=''):
     """Start a policy node with -p `parameters`, in `namespace`."""
-    arguments = [item for parameter in parameters for item in ('-p', parameter)]
+    arguments = ros_parameters(*parameters)
     if namespace:
         arguments += ['-r', f'__ns:={namespace}']
-    return NodeProcess('csil_ros.nodes.policy_node', *arguments)
+    return NodeProcess('csil_ros.nodes.policy_node', arguments, ROS_ENV)
 
 
-class Client:
+class Client(RosClient):
     """This test's rclpy node: publishes weights and learner status, records the rest."""
 
     def __init__(self):
         """Create the node in its own context on the test domain."""
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        node = self.node = rclpy.create_node('policy_test_client', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(node)
+        super().__init__('policy_test_client', ROS_ENV)
+        node = self.node
         self.commands = {'': [], '/robot_1': [], '/robot_2': []}
         self.episodes = {'': [], '/robot_1': [], '/robot_2': []}
         self.rows = []  # transition rows of both robots, in arrival order
-        self.diagnostics = {}  # status name -> (arrival time, {key: value})
         for namespace in self.commands:
             node.create_subscription(
                 Float64MultiArray, f'{namespace}/command',
@@ -104,27 +78,13 @@ class Client:
             Float64MultiArray, TRANSITIONS_TOPIC,
             lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
             STREAM_QOS)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
+        self.keep_diagnostics()
         self.weights = node.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
         self.status = node.create_publisher(String, LEARNER_STATUS_TOPIC, STATUS_QOS)
 
-    def _on_diagnostics(self, msg):
-        for status in msg.status:
-            self.diagnostics[status.name] = (time.monotonic(),
-                                             {kv.key: kv.value for kv in status.values})
-
-    def spin_until(self, predicate, timeout=10.0):
-        """Process callbacks until ``predicate()`` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
-    def spin_for(self, seconds):
-        """Process callbacks for ``seconds``."""
-        self.spin_until(lambda: False, timeout=seconds)
+    def diagnostic_entry(self, status):
+        """Keep a status as (arrival time, {key: value})."""
+        return time.monotonic(), status_values(status)
 
     def policy_status(self, robot, predicate=lambda values: True, timeout=10.0):
         """Wait for a /diagnostics of robot's policy node, from now on, that fits `predicate`."""
@@ -144,23 +104,17 @@ class Client:
         rows = [r for r in self.rows if r[0] == robot]
         return split_rows(np.stack(rows) if rows else np.zeros((0, 41)), OBS_DIM, ACTION_DIM)
 
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
 
 @pytest.fixture(scope='module')
 def run():
     """Start both bridges and robot 0's policy node; stop all with SIGINT, check clean exits."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID', str(DOMAIN_ID))
-        processes = {'bridge_0': BridgeProcess('mode:=lockstep', f'seed:={SEED}')}
+    processes = {'bridge_0': BridgeProcess('mode:=lockstep', f'seed:={SEED}', ros_env={
+        **bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID': str(DOMAIN_ID)})}
     processes['bridge_1'] = NodeProcess(
-        'sim_bridge.node', '-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9')
+        'sim_bridge.node', ['-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9'],
+        ROS_ENV)
     processes['bridge_2'] = NodeProcess(
-        'sim_bridge.node', '-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0')
+        'sim_bridge.node', ['-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0'], ROS_ENV)
     processes['policy_2'] = policy_process(
         'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', namespace='/robot_2')
     processes['policy_0'] = policy_process(
@@ -172,18 +126,10 @@ def run():
         yield state
     finally:
         client.close()
-        for process in processes.values():  # all at once: each takes a moment to exit
-            if process.process.poll() is None:
-                process.process.send_signal(signal.SIGINT)
+        codes = stop_all(processes)
         for name, process in processes.items():
-            try:
-                code = process.process.wait(timeout=15.0)
-            except subprocess.TimeoutExpired:
-                process.process.kill()
-                process.process.wait(timeout=10.0)
-                code = None
             output = process.output()
-            assert code == 0, f'{name} exited with {code} after SIGINT:\n{output}'
+            assert codes[name] == 0, f'{name} exited with {codes[name]} after SIGINT:\n{output}'
             assert 'Traceback' not in output, output
 
 

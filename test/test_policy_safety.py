@@ -13,11 +13,6 @@ bookkeeping's interrupt) are tested directly at the end.
 import json
 import math
 import os
-from pathlib import Path
-import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 from csil_ros.core.config import PolicyConfig
@@ -28,19 +23,17 @@ from csil_ros.nodes.episodes import EpisodeTracker, EvaluationSchedule
 from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, MAX_JSON_CHARS, WEIGHTS_TOPIC
 from csil_ros.nodes.outbox import Outbox
 from csil_ros.nodes.safety import CommandGuard
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values, stop_all
 from security_fixtures import pickle_payload
 from sensor_msgs.msg import JointState
 from sim_bridge.messages import QOS, stamp
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 20 + os.getpid() % 20  # apart from the other node tests' domains
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -67,29 +60,22 @@ def weights(version, value=None):
     return policy_to_bytes(policy, version, step=version)
 
 
-def start_policy(namespace, robot, parameters, log):
-    """Start a policy node process in `namespace`, its output in `log`."""
+def start_policy(namespace, robot, parameters):
+    """Start a policy node process in `namespace`."""
     arguments = ['-p', f'robot_id:={robot}', '-p', f'stale_observation_timeout_s:={STALE_S}',
-                 '-p', 'diagnostics_period_s:=0.2', '-r', f'__ns:={namespace}']
-    for parameter in parameters:
-        arguments += ['-p', parameter]
-    return subprocess.Popen([sys.executable, '-m', 'csil_ros.nodes.policy_node', '--ros-args',
-                             *arguments], cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=log,
-                            stderr=subprocess.STDOUT)
+                 '-p', 'diagnostics_period_s:=0.2', '-r', f'__ns:={namespace}',
+                 *ros_parameters(*parameters)]
+    return NodeProcess('csil_ros.nodes.policy_node', arguments, ROS_ENV)
 
 
-class Robots:
+class Robots(RosClient):
     """Plays one robot per namespace: observations and events out; commands, diagnostics in."""
 
     def __init__(self, namespaces):
         """Create the client node in its own context on this module's domain."""
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        node = self.node = rclpy.create_node('safety_robots', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(node)
-        self.publishers, self.commands, self.diagnostics = {}, {}, {}
+        super().__init__('safety_robots', ROS_ENV)
+        node = self.node
+        self.publishers, self.commands = {}, {}
         self.stamp = time.time_ns()
         for ns in namespaces:
             self.publishers[ns] = {
@@ -102,27 +88,13 @@ class Robots:
                 Float64MultiArray, f'{ns}/command',
                 lambda msg, ns=ns: self.commands[ns].append(
                     (bytes(msg.data), msg.layout.dim[0].label if msg.layout.dim else '')), QOS)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
+        self.keep_diagnostics()
         self.weights = node.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
         self.rng = np.random.default_rng(0)
 
-    def _on_diagnostics(self, msg):
-        for status in msg.status:
-            self.diagnostics[status.name] = (time.monotonic(), status.level,
-                                             {kv.key: kv.value for kv in status.values})
-
-    def spin_until(self, predicate, timeout=10.0):
-        """Process callbacks until ``predicate()`` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
-    def spin_for(self, seconds):
-        """Process callbacks for ``seconds``."""
-        self.spin_until(lambda: False, timeout=seconds)
+    def diagnostic_entry(self, status):
+        """Keep a status as (arrival time, level, {key: value})."""
+        return time.monotonic(), status.level, status_values(status)
 
     def observe(self, ns, position=None, puck_x=0.38, joints=3):
         """Publish one step's observation topics with a new stamp (random joint values)."""
@@ -171,12 +143,6 @@ class Robots:
             *self.diagnostics[name][1:]), timeout), (name, self.diagnostics.get(name))
         return self.diagnostics[name][1:]
 
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
 
 def values_of(command):
     """Return a received command's values."""
@@ -186,8 +152,7 @@ def values_of(command):
 @pytest.fixture(scope='module')
 def robots():
     """Start the three policy nodes with version 1 latched; stop them with SIGINT at the end."""
-    logs = {ns: tempfile.TemporaryFile(mode='w+') for ns in NODES}
-    processes = {ns: start_policy(ns, robot, parameters, logs[ns])
+    processes = {ns: start_policy(ns, robot, parameters)
                  for ns, (robot, parameters) in NODES.items()}
     client = Robots(NODES)
     try:
@@ -197,24 +162,18 @@ def robots():
             client.start_episode(ns)
             while not client.commands[ns]:
                 assert time.monotonic() < deadline, f'{ns} never commanded'
-                assert processes[ns].poll() is None, ns
+                assert processes[ns].process.poll() is None, ns
                 client.observe(ns)
                 client.spin_for(0.2)
         client.spin_for(0.2)
         yield client
     finally:
         client.close()
-        for process in processes.values():
-            process.send_signal(signal.SIGINT)
+        codes = stop_all(processes)
         for ns, process in processes.items():
-            try:
-                code = process.wait(timeout=15.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                code = process.wait(timeout=10.0)
-            logs[ns].seek(0)
-            output = logs[ns].read()
-            assert code == 0 and 'Traceback' not in output, f'{ns} exited {code}:\n{output}'
+            output = process.output()
+            assert codes[ns] == 0 and 'Traceback' not in output, \
+                f'{ns} exited {codes[ns]}:\n{output}'
 
 
 BAD = [{'position': [math.nan, 0.0, 0.0]}, {'puck_x': math.inf},
@@ -326,12 +285,9 @@ def test_an_oversized_episode_event_is_refused_before_parsing(robots):
 
 
 def test_a_safe_command_outside_the_bounds_stops_the_node_at_start(tmp_path):
-    with tempfile.TemporaryFile(mode='w+') as log:
-        process = start_policy('/bad', 13, ['safe_behaviour:=fixed',
-                                            'safe_command:=[9.0, 0.0, 0.0]'], log)
-        assert process.wait(timeout=60.0) == 1
-        log.seek(0)
-        assert 'safe_command [9.0, 0.0, 0.0] is not within the bounds' in log.read()
+    process = start_policy('/bad', 13, ['safe_behaviour:=fixed', 'safe_command:=[9.0, 0.0, 0.0]'])
+    assert process.wait(timeout=60.0) == 1
+    assert 'safe_command [9.0, 0.0, 0.0] is not within the bounds' in process.output()
 
 
 BOUNDS = ActionBounds((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
@@ -383,27 +339,20 @@ def test_the_transition_before_a_fallback_is_dropped_and_recording_goes_on():
 
 
 def test_the_outbox_holds_messages_until_a_reader_matched():
-    os.environ.update(ROS_ENV)
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=DOMAIN_ID)
-    node = rclpy.create_node('outbox_test', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    client = RosClient('outbox_test', ROS_ENV)
     try:
-        publisher = node.create_publisher(String, '/outbox_test', QOS)
+        publisher = client.node.create_publisher(String, '/outbox_test', QOS)
         outbox = Outbox(publisher, lambda text: String(data=text), limit=3)
         outbox.send(['a', 'b', 'c', 'd'])  # nobody reads: held, the oldest beyond 3 dropped
         assert list(outbox.held) == ['b', 'c', 'd'] and outbox.dropped == 1
         got = []
-        node.create_subscription(String, '/outbox_test', lambda msg: got.append(msg.data), QOS)
+        client.node.create_subscription(String, '/outbox_test', lambda msg: got.append(msg.data),
+                                        QOS)
         deadline = time.monotonic() + 10.0
-        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+        client.spin_until(lambda: publisher.get_subscription_count() > 0,
+                          deadline - time.monotonic())
         outbox.send(['e'])
-        while len(got) < 4 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+        client.spin_until(lambda: len(got) >= 4, deadline - time.monotonic())
         assert got == ['b', 'c', 'd', 'e'] and not outbox.held
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        client.close()

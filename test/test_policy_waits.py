@@ -11,11 +11,6 @@ lost the first transitions of its first episode.
 
 import json
 import os
-from pathlib import Path
-import signal
-import subprocess
-import sys
-import tempfile
 import time
 
 from csil_ros.core.config import PolicyConfig
@@ -23,18 +18,15 @@ from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.nodes.messages import (bytes_message, LATCHED_QOS, LEARNER_STATUS_TOPIC,
                                      STATUS_QOS, WEIGHTS_TOPIC)
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient
 from sensor_msgs.msg import JointState
 from sim_bridge.messages import QOS, stamp
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 90 + os.getpid() % 10  # apart from the other node tests' domains
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -43,40 +35,23 @@ WAIT_S = 4 * STALE_S  # how long an observation waits for its answer on purpose
 STATUS = 'policy: robot 0'
 
 
-class Robot:
+class Robot(RosClient):
     """Plays a push robot and the learner: observations, weights, status out; commands in."""
 
     def __init__(self):
         """Create the client node in its own context on this module's domain."""
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        node = self.node = rclpy.create_node('waiting_robot', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(node)
+        super().__init__('waiting_robot', ROS_ENV)
+        node = self.node
         self.topics = [node.create_publisher(kind, name, QOS) for kind, name in (
             (JointState, 'joint_states'), (PoseStamped, 'puck_pose'),
             (PointStamped, 'goal_point'))]
-        self.commands, self.diagnostics = [], {}
+        self.commands = []
         node.create_subscription(Float64MultiArray, 'command',
                                  lambda msg: self.commands.append(bytes(msg.data)), QOS)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
+        self.keep_diagnostics()
         self.weights = node.create_publisher(UInt8MultiArray, WEIGHTS_TOPIC, LATCHED_QOS)
         self.status = node.create_publisher(String, LEARNER_STATUS_TOPIC, STATUS_QOS)
         self.stamp, self.rng = time.time_ns(), np.random.default_rng(0)
-
-    def _on_diagnostics(self, msg):
-        for status in msg.status:
-            self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
-
-    def spin_until(self, predicate, timeout):
-        """Process callbacks until ``predicate()`` holds; return whether it did."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
 
     def observe(self):
         """Publish one step's observation topics with a new stamp."""
@@ -107,36 +82,20 @@ class Robot:
         assert self.spin_until(lambda: STATUS in self.diagnostics, timeout), 'no diagnostics'
         return self.diagnostics[STATUS]
 
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
 
 @pytest.fixture()
 def robot():
     """Start a paced policy node (observation trigger) without weights; SIGINT it at the end."""
-    log = tempfile.TemporaryFile(mode='w+')
-    process = subprocess.Popen(
-        [sys.executable, '-m', 'csil_ros.nodes.policy_node', '--ros-args', '-p',
-         f'stale_observation_timeout_s:={STALE_S}', '-p', 'pace_to_learner:=true', '-p',
-         'diagnostics_period_s:=0.2'],
-        cwd=REPO, env={**os.environ, **ROS_ENV}, stdout=log, stderr=subprocess.STDOUT)
+    process = NodeProcess('csil_ros.nodes.policy_node', ros_parameters(
+        f'stale_observation_timeout_s:={STALE_S}', 'pace_to_learner:=true',
+        'diagnostics_period_s:=0.2'), ROS_ENV)
     client = Robot()
     try:
         client.fresh_status(timeout=60.0)
         yield client
     finally:
         client.close()
-        process.send_signal(signal.SIGINT)
-        try:
-            code = process.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            code = process.wait(timeout=10.0)
-        log.seek(0)
-        output = log.read()
+        code, output = process.stop(), process.output()
         assert code == 0 and 'Traceback' not in output, f'exited {code}:\n{output}'
 
 

@@ -9,12 +9,7 @@ once, and that a learner reading the store by replay_seq counts each transition 
 """
 
 import os
-from pathlib import Path
 import signal
-import subprocess
-import sys
-import tempfile
-import time
 
 from csil_ros.core.rate_limiter import RateLimiter
 from csil_ros.nodes import messages
@@ -23,12 +18,10 @@ from csil_ros.nodes.outbox import RESEND_AFTER_STATUSES, TransitionOutbox
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from test_policy_node import weights
 
-REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 40 + os.getpid() % 10  # apart from the other node tests' domains
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
@@ -132,45 +125,18 @@ def test_the_holder_is_bounded_and_ignores_an_earlier_run_of_its_robot():
             box.acknowledge(bad)
 
 
-class NodeProcess:
-    """`python -m <module> --ros-args -p ...` on this test's domain, output to a file."""
-
-    def __init__(self, module, *parameters):
-        """Start the process."""
-        self.log = tempfile.TemporaryFile(mode='w+')
-        arguments = [item for parameter in parameters for item in ('-p', parameter)]
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', module, '--ros-args', *arguments], cwd=REPO,
-            env={**os.environ, **ROS_ENV}, stdout=self.log, stderr=subprocess.STDOUT)
-
-    def output(self):
-        """Return what the process printed so far."""
-        self.log.seek(0)
-        return self.log.read()
-
-    def stop(self):
-        """SIGINT, then wait (kill after 15 s); return the exit code (None if killed)."""
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-        try:
-            return self.process.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(timeout=10.0)
-            return None
+def node_process(module, *parameters):
+    """Start `python -m <module> --ros-args -p ...` on this test's domain, output to a file."""
+    return NodeProcess(module, ros_parameters(*parameters), ROS_ENV)
 
 
-class Client:
+class Client(RosClient):
     """This test's rclpy node: latches weights, records replay status, stream and diagnostics."""
 
     def __init__(self):
         """Create the node in its own context on the test domain."""
-        os.environ.update(ROS_ENV)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        node = self.node = rclpy.create_node('crash_test_client', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(node)
+        super().__init__('crash_test_client', ROS_ENV)
+        node = self.node
         self.statuses, self.stream, self.policy = [], [], {}
         node.create_subscription(
             String, messages.REPLAY_STATUS_TOPIC,
@@ -191,33 +157,18 @@ class Client:
     def _on_diagnostics(self, msg):
         for entry in msg.status:
             if entry.name.startswith('policy'):
-                self.policy = {kv.key: kv.value for kv in entry.values}
-
-    def spin_until(self, predicate, timeout):
-        """Process callbacks until ``predicate()`` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
-
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
+                self.policy = status_values(entry)
 
 
 def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
     replay_parameters = (f'store_dir:={tmp_path / "store"}', 'contract:=push',
                          'status_period_s:=0.2')
     processes = {
-        'bridge': NodeProcess('sim_bridge.node', 'mode:=lockstep', 'seed:=3'),
-        'policy': NodeProcess('csil_ros.nodes.policy_node', 'robot_id:=0',
-                              f'max_env_steps:={COLLECT_STEPS}', 'seed:=2',
-                              'stale_observation_timeout_s:=5.0', 'diagnostics_period_s:=0.3'),
-        'replay': NodeProcess('csil_ros.nodes.replay_node', *replay_parameters)}
+        'bridge': node_process('sim_bridge.node', 'mode:=lockstep', 'seed:=3'),
+        'policy': node_process('csil_ros.nodes.policy_node', 'robot_id:=0',
+                               f'max_env_steps:={COLLECT_STEPS}', 'seed:=2',
+                               'stale_observation_timeout_s:=5.0', 'diagnostics_period_s:=0.3'),
+        'replay': node_process('csil_ros.nodes.replay_node', *replay_parameters)}
     client = Client()
     try:
         client.weights.publish(messages.bytes_message(weights(1)))
@@ -229,7 +180,7 @@ def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
         assert client.policy.get('done') == 'False'  # killed mid-stream
         # Restarted at once: it takes seconds to come up, and until DDS notices the death the
         # policy node goes on publishing to the dead reader.
-        processes['replay'] = NodeProcess('csil_ros.nodes.replay_node', *replay_parameters)
+        processes['replay'] = node_process('csil_ros.nodes.replay_node', *replay_parameters)
 
         def settled():
             values, last = client.policy, client.statuses[-1] if client.statuses else {}

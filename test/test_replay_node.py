@@ -13,8 +13,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
-import time
 
 from csil_ros import store
 from csil_ros.core.data import DemonstrationSet, transitions_from_episodes
@@ -23,8 +21,7 @@ from csil_ros.nodes.replay_node import PARAMETERS
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,52 +31,31 @@ ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LO
 OBS, ACT = 4, 2
 
 
-class ReplayProcess:
+class ReplayProcess(NodeProcess):
     """`python -m csil_ros.nodes.replay_node` with -p parameters, output to a temporary file."""
 
     def __init__(self, *parameters):
         """Start the node process on the test domain."""
-        self.log = tempfile.TemporaryFile(mode='w+')
-        command = [sys.executable, '-m', 'csil_ros.nodes.replay_node', '--ros-args']
-        for parameter in parameters:
-            command += ['-p', parameter]
-        self.process = subprocess.Popen(command, cwd=REPO, env={**os.environ, **ROS_ENV},
-                                        stdout=self.log, stderr=subprocess.STDOUT)
-
-    def output(self):
-        """Return what the process printed so far."""
-        self.log.seek(0)
-        return self.log.read()
+        super().__init__('csil_ros.nodes.replay_node', ros_parameters(*parameters), ROS_ENV)
 
     def stop(self, sig=signal.SIGINT, timeout=15.0):
         """Send `sig` and assert a clean exit 0 (kill after `timeout`); return the output."""
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-        try:
-            code = self.process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(timeout=10)
-            code = None
+        code = super().stop(sig, timeout)
         output = self.output()
         assert code == 0, f'exit {code} after {signal.Signals(sig).name}:\n{output}'
         assert 'Traceback' not in output, output
         return output
 
 
-class Client:
+class Client(RosClient):
     """A plain rclpy node in its own context: feeds transitions, records the replay topics."""
+
+    spin_timeout = 15.0
 
     def __init__(self, obs_dim=OBS, action_dim=ACT):
         """Create the node, its publishers and subscriptions."""
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self._saved = {key: os.environ.get(key) for key in ROS_ENV}
-        os.environ.update(ROS_ENV)  # read by the middleware when the context starts
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = rclpy.create_node('replay_test_client', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__('replay_test_client', ROS_ENV)
         self.stream, self.statuses, self.diagnostics, self.demos = [], [], [], []
         node = self.node
         self.stream_sub = node.create_subscription(
@@ -90,7 +66,7 @@ class Client:
             lambda msg: self.statuses.append(json.loads(msg.data)), messages.STATUS_QOS)
         node.create_subscription(
             DiagnosticArray, messages.DIAGNOSTICS_TOPIC,
-            lambda msg: self.diagnostics.append({kv.key: kv.value for kv in msg.status[0].values}),
+            lambda msg: self.diagnostics.append(status_values(msg.status[0])),
             messages.DIAGNOSTICS_QOS)
         self.transitions = node.create_publisher(Float64MultiArray, messages.TRANSITIONS_TOPIC,
                                                  messages.STREAM_QOS)
@@ -105,15 +81,6 @@ class Client:
         """Return the stream rows of the messages from index `since` on, as one array."""
         width = messages.row_width(self.obs_dim, self.action_dim, messages.STREAM_HEADER)
         return np.concatenate([np.zeros((0, width))] + self.stream[since:])
-
-    def spin_until(self, predicate, timeout=15.0):
-        """Process callbacks until `predicate()` holds; return False on timeout."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
 
     def connect(self, timeout=30.0):
         """Wait until the replay node and this client see each other and a status arrived."""
@@ -149,17 +116,6 @@ class Client:
         assert self.spin_until(lambda: received, timeout), 'no demonstrations arrived'
         self.node.destroy_subscription(subscription)
         return DemonstrationSet.from_bytes(messages.bytes_from_message(received[0]))
-
-    def close(self):
-        """Destroy the node and shut its context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        for key, value in self._saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def transition(robot, seq, rng, obs_dim=OBS, action_dim=ACT):
