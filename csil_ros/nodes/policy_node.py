@@ -37,7 +37,7 @@ Commands are clamped to the contract's bounds and, with ``max_command_change``, 
 Every executed transition goes to /csil/transitions (csil_ros/nodes/episodes.py has the
 bookkeeping), every recorded episode to policy/episodes, each held until its topic has a reader,
 transitions resent until /csil/replay/status shows them stored (csil_ros/nodes/outbox.py), and
-/diagnostics reports rates, latencies and counts about once a second.
+/diagnostics reports rates, latencies and counts about once a second (policy_diagnostics.py).
 """
 
 import argparse
@@ -51,8 +51,8 @@ from csil_ros.contract import compile_contract, ContractError, load_contract
 from csil_ros.nodes.chunks import ChunkExecutor
 from csil_ros.nodes.episodes import (COLLECT, DONE, EpisodeTracker, EVALUATE,
                                      EvaluationSchedule, StampedObservations)
-from csil_ros.nodes.messages import (bytes_from_message, diagnostics_message, DIAGNOSTICS_QOS,
-                                     DIAGNOSTICS_TOPIC, EPISODES_TOPIC, json_from_message,
+from csil_ros.nodes.messages import (bytes_from_message, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
+                                     EPISODES_TOPIC, json_from_message,
                                      json_message, LATCHED_QOS, LayoutError,
                                      LEARNER_STATUS_TOPIC, MAX_JSON_CHARS,
                                      REPLAY_STATUS_TOPIC, rows_message, STATUS_QOS,
@@ -61,11 +61,12 @@ from csil_ros.nodes.outbox import Outbox, TransitionOutbox
 from csil_ros.nodes.parameters import declare, help_text
 from csil_ros.nodes.paths import config_file
 from csil_ros.nodes.policy_contract import check_contract, command_label, message_class, relative
+from csil_ros.nodes.policy_diagnostics import PolicyDiagnostics
 from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
 from csil_ros.nodes.policy_weights import WeightsReceiver
 from csil_ros.nodes.safety import CommandGuard
 from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -80,14 +81,7 @@ WARN_THROTTLE_S = 5.0  # at most one warning of a kind this often
 MAX_HELD = 50_000  # transitions (about 16 MB) or reports held while their topic has no reader
 
 
-def _percentiles(samples):
-    if not samples:
-        return '', ''
-    p50, p99 = np.percentile(np.asarray(samples) * 1e3, [50, 99])
-    return f'{p50:.3f}', f'{p99:.3f}'
-
-
-class PolicyNode(Node):
+class PolicyNode(PolicyDiagnostics, Node):
     """Acts on one robot's observations with the newest good weights (module docstring)."""
 
     def __init__(self, **kwargs):
@@ -382,77 +376,6 @@ class PolicyNode(Node):
         """Stop the parsing thread, then destroy the node."""
         self.weights.close()
         super().destroy_node()
-
-    def _report(self):
-        self._flush()  # what waited for a subscriber goes out once there is one
-        now, commands = time.monotonic(), self.counts['commands']
-        then, before = self._report_at
-        self._report_at = (now, commands)
-        rate = (commands - before) / max(now - then, 1e-9)
-        inference, latency = _percentiles(self._inference), _percentiles(self._latency)
-        self._inference, self._latency = [], []
-        refused, refusal = self.weights.status()
-        tracker, assembler = self.tracker, self.assembler
-        silent = now - self._observed_at if self._observed_at is not None else None
-        decision = tracker.decision()
-        waiting = bool(decision and self._waited)
-        done = self._done
-        guard = self.guard.counts
-        values = {
-            'robot': self.p['robot_id'], 'trigger': self.p['trigger'],
-            'achieved_rate_hz': f'{rate:.1f}', 'commands': commands,
-            'inference_ms_p50': inference[0], 'inference_ms_p99': inference[1],
-            'observation_to_command_ms_p50': latency[0],
-            'observation_to_command_ms_p99': latency[1],
-            'weights_version': self.version, 'weights_refused': refused,
-            'last_weights_refusal': refusal,
-            'refused_observations': self.counts['refused_observations'],
-            'safe_behaviour': self.guard.behaviour, 'safe_commands': guard['safe_commands'],
-            'stale': self._stale, 'stale_spells': self.counts['stale_spells'],
-            'stale_ticks': self.counts['stale_ticks'],
-            'clamped_commands': guard['clamped'], 'rate_limited_commands': guard['rate_limited'],
-            'non_finite_actions': guard['non_finite_actions'],
-            'interrupted_transitions': tracker.counts['dropped_interrupted'],
-            'held_transitions': len(self._outbox_rows.held),
-            'dropped_unread_transitions': self._outbox_rows.dropped,
-            'republished_messages': assembler.counts['republished'],
-            'stale_messages': assembler.counts['stale'],
-            'missed_ticks': self.counts['missed_ticks'],
-            'refused_events': self.counts['refused_events'],
-            'refused_status': self.counts['refused_status'],
-            'transitions': tracker.seq, 'collected_steps': tracker.collected,
-            'waiting_for_learner': waiting,
-            'accept_until': self._accept_until, 'anchored': tracker.anchored,
-            'resyncs': tracker.counts['resyncs'],
-            'late_end_events': tracker.counts['late_end_events'],
-            'late_end_mislabelled': tracker.counts['late_end_mislabelled'],
-            'unrecorded_episodes': tracker.counts['unrecorded_episodes'],
-            **self.chunks.diagnostics(),
-            'done': done, **self._outbox_rows.diagnostics()}
-        trouble = []
-        if self._stale:
-            trouble.append(f'stale: no new observation for {silent:.1f} s, safe behaviour '
-                           f'{self.guard.behaviour}')
-        bad = self.counts['refused_observations'] + guard['non_finite_actions']
-        if bad > self._refused_before:
-            trouble.append(f'{bad - self._refused_before} bad observations or actions '
-                           f'answered with the safe behaviour ({self.guard.behaviour})')
-        self._refused_before = bad
-        if self.policy is None:
-            trouble.append('no weights yet')
-        if silent is None:
-            trouble.append('no observation yet')
-        elif (silent > self.p['stale_observation_timeout_s'] and not self._stale
-              and not (waiting or done)):
-            trouble.append(f'no observation for {silent:.1f} s')
-        if not tracker.anchored:
-            trouble.append('not recording: waiting for an episode start')
-        level = (DiagnosticStatus.ERROR if self._stale
-                 else DiagnosticStatus.WARN if trouble else DiagnosticStatus.OK)
-        self._diagnostics.publish(diagnostics_message(
-            self.get_clock().now().nanoseconds, f'{self.get_name()}: robot {self.p["robot_id"]}',
-            level, '; '.join(trouble) or f'{rate:.1f} commands/s, weights v{self.version}',
-            values))
 
 
 def main(argv=None):
