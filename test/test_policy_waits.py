@@ -123,7 +123,8 @@ def test_waiting_for_weights_or_the_learner_is_no_stale_spell(robot):
                                                         1, 0)))
     robot.answers(1)
     _next_is_computed(robot, 1)
-    robot.allow(int(robot.fresh_status()['collected_steps']))  # paced from now on
+    robot.allow(0)  # paced from now on
+    robot.fresh_status()  # a diagnostics period for the status to arrive
     robot.observe()
     assert not robot.spin_until(lambda: len(robot.commands) > 2, WAIT_S)
     robot.allow(1000)
