@@ -18,6 +18,7 @@ from csil_ros.reference.rollouts import run_episode
 import numpy as np
 import pytest
 from sim_bridge.tasks import make_task
+from test_reference_loop import _config
 import torch
 
 
@@ -230,22 +231,9 @@ def test_rollouts_execute_chunks_open_loop():
             np.testing.assert_array_equal(seen[t // 4], episode['observations'][t])
 
 
-def _tiny(tmp_path):
-    path = tmp_path / 'tiny.yaml'
-    path.write_text(
-        'checkpoint_every: 150\n'
-        'learner:\n'
-        '  policy: {hidden_sizes: [32, 32], num_features: 32}\n'
-        '  critic: {hidden_size: 32}\n'
-        '  bc: {steps: 30, batch_size: 32}\n'
-        '  critic_pretrain: {steps: 10, batch_size: 32}\n'
-        '  replay: {min_online_transitions: 100, online_batch_size: 32, demo_batch_size: 32}\n')
-    return str(path)
-
-
 def test_the_reference_loop_runs_with_chunks_of_four(tmp_path, capsys):
     run_dir = tmp_path / 'run'
-    assert main(['--config', _tiny(tmp_path), '--run-dir', str(run_dir), '--chunk', '4',
+    assert main(['--config', _config(tmp_path), '--run-dir', str(run_dir), '--chunk', '4',
                  '--task', 'push', '--demo-episodes', '2', '--env-steps', '300',
                  '--eval-every', '150', '--eval-episodes', '2', '--threads', '1',
                  '--no-progress']) == 0
@@ -262,6 +250,6 @@ def test_the_reference_loop_runs_with_chunks_of_four(tmp_path, capsys):
 
 
 def test_the_chunk_option_is_validated(tmp_path, capsys):
-    assert load_config(_tiny(tmp_path), {'chunk': 8}).learner.policy.chunk == 8
-    assert main(['--config', _tiny(tmp_path), '--chunk', '0']) == 2
+    assert load_config(_config(tmp_path), {'chunk': 8}).learner.policy.chunk == 8
+    assert main(['--config', _config(tmp_path), '--chunk', '0']) == 2
     assert 'chunk must be an integer >= 1' in capsys.readouterr().err
