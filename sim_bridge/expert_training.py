@@ -136,6 +136,7 @@ class ExpertTraining:
                    'wall_s': round(self.wall, 1), 'eval_episodes': eval_episodes,
                    'expert_return_mean': expert['return_mean'],
                    'expert_return_std': expert['return_std'],
+                   'expert_returns': [round(r, 3) for r in expert['returns']],
                    'random_return_mean': rand['return_mean'],
                    'random_return_std': rand['return_std'], 'torch': torch.__version__}
         (out_dir / f'{self.task}.json').write_text(json.dumps(summary, indent=2) + '\n')

@@ -15,8 +15,8 @@ from pathlib import Path
 import subprocess
 import sys
 
+from csil_ros.experiment.config_files import write_changed
 import pytest
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 60 + os.getpid() % 30
@@ -30,17 +30,8 @@ TINY = {
 
 
 def _params_file(tmp_path, changes):
-    raw = yaml.safe_load((REPO / 'config' / 'experiment_push.yaml').read_text())
-    for section, values in changes.items():
-        params = raw[section]['ros__parameters']
-        for key, value in values.items():
-            if isinstance(value, dict):
-                params.setdefault(key, {}).update(value)
-            else:
-                params[key] = value
-    path = tmp_path / 'experiment.yaml'
-    path.write_text(yaml.safe_dump(raw))
-    return path
+    return write_changed(REPO / 'config' / 'experiment_push.yaml', changes,
+                         tmp_path / 'experiment.yaml')
 
 
 def _run(params, run_dir, timeout=480):

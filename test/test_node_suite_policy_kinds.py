@@ -20,8 +20,8 @@ import subprocess
 import sys
 
 from csil_ros.core.serialization import policy_info
+from csil_ros.experiment.config_files import write_changed
 import pytest
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 50 + os.getpid() % 10  # apart from the other node tests' domains
@@ -42,21 +42,11 @@ ACTIVE = re.compile(r'weights version (\d+) \(learner step (\d+)\) active')
 
 
 def _params_file(tmp_path, kind):
-    raw = yaml.safe_load((REPO / 'config' / 'experiment_push.yaml').read_text())
     learner = {**TINY['learner'], 'policy': {'kind': kind}}
     if kind in CLIPPED:
         learner['finetune'] = {'reward_grad_clip': CLIPPED[kind]}
-    changes = {**TINY, 'learner': learner}
-    for section, values in changes.items():
-        params = raw[section]['ros__parameters']
-        for key, value in values.items():
-            if isinstance(value, dict):
-                params.setdefault(key, {}).update(value)
-            else:
-                params[key] = value
-    path = tmp_path / 'experiment.yaml'
-    path.write_text(yaml.safe_dump(raw))
-    return path
+    return write_changed(REPO / 'config' / 'experiment_push.yaml', {**TINY, 'learner': learner},
+                         tmp_path / 'experiment.yaml')
 
 
 @pytest.fixture(scope='module', params=KINDS)

@@ -31,6 +31,7 @@ import tempfile
 import threading
 import time
 
+from csil_ros.experiment.config_files import write_changed
 from csil_ros.experiment.monitor import POLICY_STATUS
 from csil_ros.nodes.messages import (DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, json_from_message,
                                      LEARNER_STATUS_TOPIC, STATUS_QOS)
@@ -39,7 +40,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import String
-import yaml
 
 MODULE_NAMES = {'csil_ros.nodes.policy_node': 'policy', 'sim_bridge.node': 'sim_bridge',
                 'csil_ros.nodes.replay_node': 'replay', 'csil_ros.nodes.learner_node': 'learner'}
@@ -48,7 +48,6 @@ SETTLE_MARGIN_S = 600.0  # runner timeout beyond the wall budget: pretraining, s
 
 def parameter_file(path: Path, robots: int, minutes: float, pretrain_steps: int) -> Path:
     """Write the soak's parameter file (the push experiment, changed) to `path`."""
-    raw = yaml.safe_load(Path(config_file('experiment_push')).read_text())
     changes = {
         'experiment': {'robots': robots, 'wall_budget_s': minutes * 60.0,
                        'timeout_s': minutes * 60.0 + SETTLE_MARGIN_S},
@@ -57,15 +56,7 @@ def parameter_file(path: Path, robots: int, minutes: float, pretrain_steps: int)
                     'min_online_transitions': min(pretrain_steps, 1000)},
         # Collect until the wall budget ends the run; a short evaluation every 2000 steps.
         'policy': {'max_env_steps': 2**31 - 1, 'eval_every_steps': 2000, 'eval_episodes': 2}}
-    for section, values in changes.items():
-        params = raw[section]['ros__parameters']
-        for key, value in values.items():
-            if isinstance(value, dict):
-                params.setdefault(key, {}).update(value)
-            else:
-                params[key] = value
-    path.write_text(yaml.safe_dump(raw, sort_keys=False))
-    return path
+    return write_changed(config_file('experiment_push'), changes, path)
 
 
 def process_name(cmdline: list) -> str:

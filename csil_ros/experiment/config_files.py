@@ -168,6 +168,25 @@ def render(name: str) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def write_changed(source: Path, changes: dict, path: Path) -> Path:
+    """
+    Write the parameter file `source` with `changes` merged in to `path`; return `path`.
+
+    `changes` maps a node section to {parameter: value}; a dict value updates a parameter group
+    (such as learner's `bc`) key by key instead of replacing it.
+    """
+    raw = yaml.safe_load(Path(source).read_text())
+    for section, values in changes.items():
+        params = raw[section]['ros__parameters']
+        for key, value in values.items():
+            if isinstance(value, dict):
+                params.setdefault(key, {}).update(value)
+            else:
+                params[key] = value
+    Path(path).write_text(yaml.safe_dump(raw, sort_keys=False))
+    return Path(path)
+
+
 def main() -> int:
     """Write every experiment file into config/."""
     for name in EXPERIMENTS:

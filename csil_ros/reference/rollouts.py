@@ -51,4 +51,4 @@ def evaluate(env, act, episodes: int, seed: int) -> dict:
     returns = np.array([s['return'] for s in stats])
     return {'return_mean': float(returns.mean()), 'return_std': float(returns.std()),
             'success_rate': float(np.mean([s['success'] for s in stats])),
-            'episodes': episodes}
+            'episodes': episodes, 'returns': returns.tolist()}
