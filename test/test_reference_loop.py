@@ -84,6 +84,15 @@ def test_exploration_scale_multiplies_the_pre_tanh_spread_of_online_actions(tmp_
     assert np.allclose(spreads[2.0], 2.0, atol=0.3)
 
 
+def test_exploration_scale_of_a_policy_without_one_std_is_refused(tmp_path):
+    path = tmp_path / 'flow.yaml'
+    path.write_text('exploration_scale: 3.0\nlearner:\n  policy: {kind: flow}\n')
+    with pytest.raises(ValueError, match='a flow policy has no single std'):
+        load_config(str(path), {})
+    path.write_text('exploration_scale: 3.0\nlearner:\n  policy: {kind: mlp}\n')
+    assert load_config(str(path), {}).exploration_scale == 3.0
+
+
 def test_online_transitions_carry_the_task_reward_that_sac_learns_from(tmp_path):
     config = load_config(_config(tmp_path, 'sac'), {'task': 'push', 'demo_episodes': 2,
                                                     'threads': 1, 'env_steps': 40})

@@ -15,6 +15,7 @@ MIN_VAR = 1e-5
 MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
 
 POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
+GAUSSIAN_KINDS = ('hetstat', 'mlp')  # tanh-Gaussian policies: one loc and one std per action
 STATIONARY_ACTIVATIONS = ('triangle', 'sin_cos', 'periodic_relu')
 METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
 

@@ -20,7 +20,8 @@ import time
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from csil_ros.core.chunks import (ActionQueue, check_chunk, chunk_action_dim,
                                   chunk_demonstrations, ChunkAssembler)
-from csil_ros.core.config import learner_config_from_dict, LearnerConfig, METHODS
+from csil_ros.core.config import (GAUSSIAN_KINDS, learner_config_from_dict, LearnerConfig,
+                                  METHODS)
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.reference import results
@@ -82,6 +83,11 @@ def load_config(path: str, overrides: dict) -> ReferenceConfig:
             target = getattr(config.learner, section) if section else config.learner
             setattr(target, name, overrides[key])
     check_chunk(config.learner.policy.chunk)
+    kind = config.learner.policy.kind
+    if config.exploration_scale != 1.0 and kind not in GAUSSIAN_KINDS:
+        raise ValueError(f'exploration_scale {config.exploration_scale} widens a tanh-Gaussian '
+                         f'policy (kinds {", ".join(GAUSSIAN_KINDS)}); a {kind} policy has no '
+                         f'single std to widen: leave exploration_scale at 1')
     return config
 
 
