@@ -16,7 +16,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
-from sim_bridge import recorder
+from sim_bridge import recorder, tasks
 from sim_bridge.tasks import make_task, push
 import yaml
 
@@ -208,7 +208,8 @@ def test_failed_read_back_leaves_nothing(tmp_path, monkeypatch, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_task_without_expert_fails_clearly(tmp_path, capsys):
+def test_task_without_expert_fails_clearly(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(tasks, 'EXPERT_DIR', tmp_path / 'no_experts')
     assert recorder.main(['-o', str(tmp_path / 'bag'), '--task', 'hopper', '--quiet']) == 1
     assert 'no expert for task' in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
