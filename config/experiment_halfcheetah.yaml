@@ -190,6 +190,9 @@ learner:
       # critics reduced with min (1 as the reference, 2 = twin). Range 1 .. 16. Default: 1.
       # Read-only.
       num_critics: 1
+      # each critic head regressed to the target (SAC, TD3) instead of their minimum (the
+      # reference). Default: false. Read-only.
+      per_head_bellman: false
     bc:
       # behavioural cloning Adam steps, steps (0 keeps the untrained policy). Range 0 ..
       # 2147483647. Default: 25000. Read-only.

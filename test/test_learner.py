@@ -95,6 +95,25 @@ def test_reward_grad_clip_bounds_each_refinement_step():
     assert 'reward_grad_norm' not in ready_learner('csil').update()  # default 0: the reference
 
 
+@pytest.mark.parametrize('per_head', [False, True])
+def test_twin_critic_bellman_trains_the_min_or_every_head(per_head):
+    # critic.per_head_bellman: the reference regresses min(Q1, Q2), so a head that is never the
+    # minimum gets no gradient; SAC regresses each head to the shared target.
+    config = small_config('sac')
+    config.critic.num_critics = 2
+    config.critic.per_head_bellman = per_head
+    learner = Learner(OBS_DIM, ACTION_DIM, config)
+    learner.start_finetuning()
+    fill_online(learner)
+    high = learner.nets.critic.heads[1]
+    with torch.no_grad():
+        high[-1].bias += 100.0  # head 1 above head 0 everywhere
+    before = high[-1].weight.clone()
+    learner.update()
+    moved = not torch.equal(before, high[-1].weight)
+    assert moved == per_head
+
+
 def test_no_refine_ablation_keeps_the_reward_model_fixed():
     learner = ready_learner('csil_no_refine')
     reward = {k: v.clone() for k, v in learner.nets.reward_model.state_dict().items()}

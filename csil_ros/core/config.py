@@ -81,6 +81,10 @@ class CriticConfig:
 
     hidden_size: int = 256  # both hidden layers (sil/networks.py critic)
     num_critics: int = 1  # 1 in the reference; 2 gives a twin critic reduced with min
+    # False: the Bellman loss trains the minimum of the heads, as the reference does
+    # (sil/learning.py, "reduce via min even for 1D"). True: each head is regressed to the
+    # shared target, as SAC and TD3 do (the locomotion experts, sim_bridge/expert_training.py).
+    per_head_bellman: bool = False
 
 
 @dataclass

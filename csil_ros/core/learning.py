@@ -64,7 +64,8 @@ class Learner:
             beta=ft.beta, gamma=gamma, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
             refine_reward=ft.refine_reward, log_ratio_floor=ft.online_log_ratio_floor,
             max_value=MAX_REWARD / (1.0 - gamma), target_entropy=-float(action_dim),
-            reward_in_q=ft.reward_in_q, reward_grad_clip=ft.reward_grad_clip)
+            reward_in_q=ft.reward_in_q, reward_grad_clip=ft.reward_grad_clip,
+            per_head_bellman=config.critic.per_head_bellman)
 
         torch.manual_seed(config.seed)  # network initialisation
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed + 1)

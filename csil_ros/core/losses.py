@@ -48,7 +48,11 @@ def action_jacobian_penalty(q: torch.Tensor, action: torch.Tensor,
 
 def soft_bellman_loss(q: torch.Tensor, reward: torch.Tensor, discount: torch.Tensor,
                       gamma: float, next_value: torch.Tensor):
-    """Return mean((Q(s, a) - (r + gamma * notdone * V(s')))^2) with a fixed target."""
+    """
+    Return mean((Q(s, a) - (r + gamma * notdone * V(s')))^2) with a fixed target.
+
+    q is (batch,) or (heads, batch): every head regressed to the same target, averaged.
+    """
     target = (reward + gamma * discount * next_value).detach()
     error = q - target
     sq = error.square().mean()

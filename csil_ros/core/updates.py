@@ -56,6 +56,7 @@ class UpdateSettings:
     # Q = r(s, a) + C(s, a) adds the reward model's known reward (FinetuneConfig.reward_in_q).
     reward_in_q: bool = False
     reward_grad_clip: float = 0.0  # FinetuneConfig.reward_grad_clip; 0: none (reference)
+    per_head_bellman: bool = False  # CriticConfig.per_head_bellman; False: the min (reference)
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -168,9 +169,11 @@ def finetune_step(nets: Networks, opts: Optimizers, demo: Batch, online: Batch,
 
     # Critic (and reward) loss.
     action = action.detach().requires_grad_(True)
-    q = nets.critic(obs, action)
+    q_heads = nets.critic.all_heads(obs, action)
+    q = q_heads.min(0).values
     critic_loss, metrics = losses.soft_bellman_loss(
-        q, torch.zeros_like(reward) if decomposed else reward.detach(), discount, s.gamma,
+        q_heads if s.per_head_bellman else q,
+        torch.zeros_like(reward) if decomposed else reward.detach(), discount, s.gamma,
         next_value)
     if coherent and s.refine_reward:
         refine, refine_metrics = losses.reward_refinement_loss(
