@@ -18,7 +18,7 @@ import time
 
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from csil_ros.core.config import CriticConfig, LearnerConfig, PolicyConfig, ReplayConfig
-from csil_ros.core.learning import Learner
+from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.reference.rollouts import evaluate
 import numpy as np
 from sim_bridge.tasks import GYM_IDS, make_task
@@ -27,6 +27,10 @@ from tqdm import tqdm
 
 EXPERT_DIR = Path(__file__).resolve().parent / 'experts'
 EVAL_SEED = 2_000_000  # evaluation episodes are disjoint from training and demonstration seeds
+# The last update's metrics logged with each evaluation: enough to tell a stuck temperature or a
+# diverging critic from a slow start.
+LOGGED_METRICS = ('temperature', 'q_mean', 'sq_bellman_error', 'actor_log_prob')
+CURVE_FIELDS = ('env_steps', 'return_mean', 'return_std', 'wall_s') + LOGGED_METRICS
 
 
 def sac_config(seed: int, threads: int) -> LearnerConfig:
@@ -93,6 +97,7 @@ class ExpertTraining:
         warmup = self.learner.config.replay.min_online_transitions
         bar = tqdm(total=env_steps, initial=self.env_steps, desc=f'SAC {self.task}',
                    unit='step', disable=not progress, mininterval=2.0)
+        metrics = {}
         while self.env_steps < env_steps:
             if self.learner.online_replay.inserted < warmup:
                 action = self.rng.uniform(-1.0, 1.0, self.env.action_space.shape)
@@ -107,16 +112,19 @@ class ExpertTraining:
             self.env_steps += 1
             bar.update(1)
             if self.learner.ready_to_update():
-                self.learner.update()
+                metrics = self.learner.update()
             if self.env_steps % eval_every == 0:
                 result = evaluate(self.eval_env, self.act_deterministic, 5, EVAL_SEED)
+                logged = {k: round(v, 4) for k, v in metrics_to_floats(metrics).items()
+                          if k in LOGGED_METRICS}
                 self.history.append({'env_steps': self.env_steps,
                                      'return_mean': result['return_mean'],
                                      'return_std': result['return_std'],
-                                     'wall_s': round(time.time() - start, 1)})
+                                     'wall_s': round(time.time() - start, 1), **logged})
                 bar.set_postfix(ret=f'{result["return_mean"]:.0f}')
                 tqdm.write(f'{self.task} step {self.env_steps}: return '
-                           f'{result["return_mean"]:.1f} +- {result["return_std"]:.1f}')
+                           f'{result["return_mean"]:.1f} +- {result["return_std"]:.1f} '
+                           + ' '.join(f'{k} {v:.3g}' for k, v in logged.items()))
             if self.env_steps % checkpoint_every == 0:
                 self.wall = time.time() - start
                 self.save()
@@ -141,7 +149,7 @@ class ExpertTraining:
                    'random_return_std': rand['return_std'], 'torch': torch.__version__}
         (out_dir / f'{self.task}.json').write_text(json.dumps(summary, indent=2) + '\n')
         with open(out_dir / f'{self.task}_training.csv', 'w', newline='') as handle:
-            writer = csv.DictWriter(handle, ['env_steps', 'return_mean', 'return_std', 'wall_s'])
+            writer = csv.DictWriter(handle, CURVE_FIELDS, restval='')
             writer.writeheader()
             writer.writerows(self.history)
         return summary
