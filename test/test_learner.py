@@ -3,8 +3,8 @@
 from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready_learner,
                            small_config)
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from csil_ros.core.config import CriticConfig, LearnerConfig, METHODS
 from csil_ros.core.critics import Critic
+from csil_ros.core.config import CriticConfig, LearnerConfig, METHODS
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.replay import DemonstrationReplay
 import numpy as np

@@ -16,7 +16,8 @@ def _head(in_dim: int, width: int, layers: str) -> nn.Sequential:
 
 class Critic(nn.Module):
     """
-    Q(s, a): two hidden layers (CriticConfig.layers) and Linear(1) per head.
+    Q(s, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) per head (or ReLU
+    layers, CriticConfig.layers).
 
     With num_critics > 1 the heads run as one batched network and forward returns their
     minimum (twin critics); with one head it is the reference's single critic.
