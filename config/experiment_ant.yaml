@@ -187,9 +187,6 @@ learner:
     critic:
       # width of both critic hidden layers, units. Range 1 .. 65536. Default: 256. Read-only.
       hidden_size: 256
-      # hidden layers: layernorm_tanh (the reference) or relu (SAC as usually run on Gym MuJoCo).
-      # Default: layernorm_tanh. Read-only.
-      layers: layernorm_tanh
       # critics reduced with min (1 as the reference, 2 = twin). Range 1 .. 16. Default: 1.
       # Read-only.
       num_critics: 1

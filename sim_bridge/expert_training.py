@@ -34,10 +34,10 @@ CURVE_FIELDS = ('env_steps', 'return_mean', 'return_std', 'wall_s') + LOGGED_MET
 
 
 def sac_config(seed: int, threads: int) -> LearnerConfig:
-    """SAC as usually run on Gym MuJoCo: 256-256 MLP actor, twin ReLU critics, 10k random steps."""
+    """SAC as usually run on Gym MuJoCo: 256-256 MLP actor, twin critics, 10k random steps."""
     return LearnerConfig(
         method='sac', seed=seed, torch_threads=threads, policy=PolicyConfig(kind='mlp'),
-        critic=CriticConfig(num_critics=2, per_head_bellman=True, layers='relu'),
+        critic=CriticConfig(num_critics=2, per_head_bellman=True),
         replay=ReplayConfig(online_batch_size=256, demo_batch_size=0,
                             min_online_transitions=10_000))
 

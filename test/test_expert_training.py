@@ -25,7 +25,7 @@ def _train(tmp_path, env_steps):
 def test_sac_expert_config_trains_every_twin_head():
     config = sac_config(seed=0, threads=1)
     assert config.method == 'sac' and config.critic.num_critics == 2
-    assert config.critic.per_head_bellman and config.critic.layers == 'relu'
+    assert config.critic.per_head_bellman
 
 
 def test_train_record_and_resume(tmp_path, capsys):

@@ -3,8 +3,7 @@
 from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready_learner,
                            small_config)
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from csil_ros.core.critics import Critic
-from csil_ros.core.config import CriticConfig, LearnerConfig, METHODS
+from csil_ros.core.config import LearnerConfig, METHODS
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.replay import DemonstrationReplay
 import numpy as np
@@ -113,18 +112,6 @@ def test_twin_critic_bellman_trains_the_min_or_every_head(per_head):
     learner.update()
     moved = not torch.equal(before, high[-1].weight)
     assert moved == per_head
-
-
-def test_critic_layers_reference_or_relu():
-    reference = Critic(OBS_DIM, ACTION_DIM, CriticConfig())
-    relu = Critic(OBS_DIM, ACTION_DIM, CriticConfig(layers='relu'))
-    assert any(isinstance(m, torch.nn.LayerNorm) for m in reference.modules())
-    assert not any(isinstance(m, torch.nn.LayerNorm) for m in relu.modules())
-    assert sum(isinstance(m, torch.nn.ReLU) for m in relu.modules()) == 2
-    obs, action = torch.zeros(4, OBS_DIM), torch.zeros(4, ACTION_DIM)
-    assert relu(obs, action).shape == reference(obs, action).shape == (4,)
-    with pytest.raises(ValueError, match='critic layers must be one of'):
-        CriticConfig(layers='gelu')
 
 
 def test_no_refine_ablation_keeps_the_reward_model_fixed():

@@ -15,7 +15,6 @@ MIN_VAR = 1e-5
 MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
 
 POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
-CRITIC_LAYERS = ('layernorm_tanh', 'relu')
 GAUSSIAN_KINDS = ('hetstat', 'mlp')  # tanh-Gaussian policies: one loc and one std per action
 STATIONARY_ACTIVATIONS = ('triangle', 'sin_cos', 'periodic_relu')
 METHODS = ('csil', 'csil_mlp', 'csil_no_refine', 'sqil', 'bc', 'sac')
@@ -78,23 +77,14 @@ class PolicyConfig:
 
 @dataclass
 class CriticConfig:
-    """Critic network on [s, a]: two hidden layers of hidden_size, then Linear(1) per head."""
+    """Critic network: Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) on [s, a]."""
 
     hidden_size: int = 256  # both hidden layers (sil/networks.py critic)
-    # 'layernorm_tanh': Linear -> LayerNorm -> tanh -> Linear -> ELU (sil/networks.py, the
-    # reference); 'relu': Linear -> ReLU -> Linear -> ReLU, the critic of SAC as usually run on
-    # Gym MuJoCo (Haarnoja et al. 2018; the SAC experts, sim_bridge/expert_training.py).
-    layers: str = 'layernorm_tanh'
     num_critics: int = 1  # 1 in the reference; 2 gives a twin critic reduced with min
     # False: the Bellman loss trains the minimum of the heads, as the reference does
     # (sil/learning.py, "reduce via min even for 1D"). True: each head is regressed to the
     # shared target, as SAC and TD3 do (the locomotion experts, sim_bridge/expert_training.py).
     per_head_bellman: bool = False
-
-    def __post_init__(self):
-        """Reject an unknown layer layout."""
-        if self.layers not in CRITIC_LAYERS:
-            raise ValueError(f'critic layers must be one of {CRITIC_LAYERS}, got {self.layers!r}')
 
 
 @dataclass

@@ -6,18 +6,9 @@ import torch
 from torch import nn
 
 
-def _head(in_dim: int, width: int, layers: str) -> nn.Sequential:
-    if layers == 'relu':
-        return nn.Sequential(nn.Linear(in_dim, width), nn.ReLU(), nn.Linear(width, width),
-                             nn.ReLU(), nn.Linear(width, 1))
-    return nn.Sequential(nn.Linear(in_dim, width), nn.LayerNorm(width), nn.Tanh(),
-                         nn.Linear(width, width), nn.ELU(), nn.Linear(width, 1))
-
-
 class Critic(nn.Module):
     """
-    Q(s, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) per head (or ReLU
-    layers, CriticConfig.layers).
+    Q(s, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1) per head.
 
     With num_critics > 1 the heads run as one batched network and forward returns their
     minimum (twin critics); with one head it is the reference's single critic.
@@ -30,7 +21,10 @@ class Critic(nn.Module):
         if width < 1 or heads < 1:
             raise ValueError(f'critic hidden_size and num_critics must be >= 1, got {config}')
         self.heads = nn.ModuleList(
-            _head(obs_dim + action_dim, width, config.layers) for _ in range(heads))
+            nn.Sequential(
+                nn.Linear(obs_dim + action_dim, width), nn.LayerNorm(width), nn.Tanh(),
+                nn.Linear(width, width), nn.ELU(), nn.Linear(width, 1))
+            for _ in range(heads))
 
     def all_heads(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Return every head's Q value, shape (heads, batch)."""

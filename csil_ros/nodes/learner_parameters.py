@@ -54,8 +54,6 @@ FIELD_DOCS = {
                      'pretrained_policy', (1, 1000)),
     'critic.hidden_size': ('width of both critic hidden layers, units', (1, 65536)),
     'critic.num_critics': ('critics reduced with min (1 as the reference, 2 = twin)', (1, 16)),
-    'critic.layers': ('hidden layers: layernorm_tanh (the reference) or relu (SAC as usually '
-                      'run on Gym MuJoCo)', None),
     'critic.per_head_bellman': ('each critic head regressed to the target (SAC, TD3) instead '
                                 'of their minimum (the reference)', None),
     'bc.steps': ('behavioural cloning Adam steps, steps (0 keeps the untrained policy)',
