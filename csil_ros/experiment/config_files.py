@@ -47,7 +47,7 @@ def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
 
-    The demonstration bag is not bundled yet: `csil-ros train-expert --task <task>`, then
+    Hopper's bag is bundled; for the others, `csil-ros train-expert --task <task>`, then
     `csil-ros record-demos --task <task> -o sim_bridge/bags/<task>_demos_mcap`; until then the
     replay node exits at start saying so.
     """
