@@ -251,7 +251,13 @@ def test_fixed_in_the_timer_trigger_sends_the_safe_command_byte_for_byte(robots)
     robots.spin_for(0.3)
     spell = robots.commands[ns][seen:]
     assert len(spell) >= 10 and set(spell) == {safe}  # one at every 50 Hz tick
-    assert robots.answer(ns) != safe
+    # On a slow host the spell's last tick can cross the observation: such stragglers are the
+    # safe command, and the observation's own answer follows them.
+    seen = len(robots.commands[ns])
+    robots.observe(ns)
+    assert robots.spin_until(lambda: safe not in robots.commands[ns][-1:], 5.0)
+    after = robots.commands[ns][seen:]
+    assert after[-1] != safe and set(after[:-1]) <= {safe}, after
     level, values = robots.status(ns, lambda level, v: v['stale'] == 'False')
     assert int(values['stale_ticks']) - int(before['stale_ticks']) >= len(spell)
     assert int(values['stale_spells']) > int(before['stale_spells'])
