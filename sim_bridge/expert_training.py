@@ -7,6 +7,11 @@ Writes, in --out-dir (default sim_bridge/experts): <task>.safetensors (the polic
 (expert return mean and std over --eval-episodes deterministic episodes, the random policy's
 return for normalised scores, steps, seed, wall time) and <task>_training.csv (evaluations during
 training). A checkpoint in --work-dir lets an interrupted run continue where it stopped.
+
+SAC's locomotion curves are not monotone (Hopper here: 2905 at 140k, 1205 at 160k over 5
+episodes), so the run also keeps the policy of its best 5-episode evaluation; `--export best`
+writes that one instead of the last, evaluated afresh over --eval-episodes (the record says
+which was exported and at what step).
 """
 
 import argparse
@@ -22,6 +27,7 @@ from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.reference.rollouts import evaluate
 import numpy as np
 from sim_bridge.tasks import GYM_IDS, make_task
+from sim_bridge.tasks.policy_expert import PolicyExpert
 import torch
 from tqdm import tqdm
 
@@ -63,6 +69,9 @@ class ExpertTraining:
         self.learner.start_finetuning()
         self.rng = np.random.default_rng(seed)
         self.env_steps, self.episodes, self.history, self.wall = 0, 0, [], 0.0
+        # The policy of the best training-time evaluation: {'env_steps', 'return_mean',
+        # 'policy' (serialised bytes)}; None before the first evaluation.
+        self.best = None
 
     def checkpoint_path(self) -> Path:
         """Return where this run's checkpoint lives."""
@@ -70,10 +79,13 @@ class ExpertTraining:
 
     def save(self):
         """Checkpoint learner, replay and counters atomically."""
-        save_checkpoint(self.checkpoint_path(), {
-            'learner': self.learner.state_dict(include_replay=True),
-            'loop': {'env_steps': self.env_steps, 'episodes': self.episodes,
-                     'wall': self.wall, 'history': json.dumps(self.history)}})
+        state = {'learner': self.learner.state_dict(include_replay=True),
+                 'loop': {'env_steps': self.env_steps, 'episodes': self.episodes,
+                          'wall': self.wall, 'history': json.dumps(self.history)}}
+        if self.best is not None:  # bytes as a uint8 tensor: the weights-only loader takes it
+            state['best'] = {**self.best, 'policy': torch.frombuffer(
+                bytearray(self.best['policy']), dtype=torch.uint8)}
+        save_checkpoint(self.checkpoint_path(), state)
 
     def restore(self):
         """Continue from the checkpoint if there is one; return whether there was."""
@@ -84,6 +96,11 @@ class ExpertTraining:
         loop = state['loop']
         self.env_steps, self.episodes = int(loop['env_steps']), int(loop['episodes'])
         self.wall, self.history = float(loop['wall']), json.loads(loop['history'])
+        if 'best' in state:  # checkpoints written before the best policy was kept have none
+            best = state['best']
+            self.best = {'env_steps': int(best['env_steps']),
+                         'return_mean': float(best['return_mean']),
+                         'policy': best['policy'].numpy().tobytes()}
         return True
 
     def act_deterministic(self, obs):
@@ -121,6 +138,11 @@ class ExpertTraining:
                                      'return_mean': result['return_mean'],
                                      'return_std': result['return_std'],
                                      'wall_s': round(time.time() - start, 1), **logged})
+                if self.best is None or result['return_mean'] > self.best['return_mean']:
+                    self.best = {'env_steps': self.env_steps,
+                                 'return_mean': result['return_mean'],
+                                 'policy': self.learner.export_policy(
+                                     self.learner.counters['updates'])}
                 bar.set_postfix(ret=f'{result["return_mean"]:.0f}')
                 tqdm.write(f'{self.task} step {self.env_steps}: return '
                            f'{result["return_mean"]:.1f} +- {result["return_std"]:.1f} '
@@ -132,15 +154,26 @@ class ExpertTraining:
         self.wall = time.time() - start
         self.save()
 
-    def export(self, out_dir: Path, eval_episodes: int):
+    def exported_policy(self, which: str):
+        """Return (policy bytes, env steps it was trained for) of the 'last' or 'best' policy."""
+        if which == 'last':
+            return self.learner.export_policy(self.learner.counters['updates']), self.env_steps
+        if self.best is None:
+            raise ValueError('--export best: this run has no evaluation with a kept policy yet '
+                             '(its checkpoint predates keeping one, or no evaluation ran)')
+        return self.best['policy'], self.best['env_steps']
+
+    def export(self, out_dir: Path, eval_episodes: int, which: str = 'last'):
         """Write the expert policy, its evaluated returns and the training curve."""
         out_dir.mkdir(parents=True, exist_ok=True)
-        expert = evaluate(self.eval_env, self.act_deterministic, eval_episodes, EVAL_SEED)
+        policy, policy_steps = self.exported_policy(which)
+        expert = evaluate(self.eval_env, PolicyExpert(policy).act, eval_episodes, EVAL_SEED)
         rand = random_returns(self.task, eval_episodes, self.seed)
-        (out_dir / f'{self.task}.safetensors').write_bytes(
-            self.learner.export_policy(self.learner.counters['updates']))
+        (out_dir / f'{self.task}.safetensors').write_bytes(policy)
         summary = {'task': self.task, 'gym_id': GYM_IDS[self.task], 'seed': self.seed,
-                   'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
+                   'env_steps': self.env_steps, 'exported': which,
+                   'exported_policy_env_steps': policy_steps,
+                   'updates': self.learner.counters['updates'],
                    'wall_s': round(self.wall, 1), 'eval_episodes': eval_episodes,
                    'expert_return_mean': expert['return_mean'],
                    'expert_return_std': expert['return_std'],
@@ -168,6 +201,8 @@ def main(argv=None) -> int:
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--out-dir', default=str(EXPERT_DIR))
     parser.add_argument('--work-dir', default='runs/experts', help='checkpoints go here')
+    parser.add_argument('--export', choices=('last', 'best'), default='last',
+                        help='the last policy, or the one of the best 5-episode evaluation')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     work_dir = Path(args.work_dir)
@@ -176,7 +211,7 @@ def main(argv=None) -> int:
     if run.restore():
         print(f'resumed {args.task} at step {run.env_steps}', flush=True)
     run.train(args.env_steps, args.eval_every, args.checkpoint_every, not args.no_progress)
-    summary = run.export(Path(args.out_dir), args.eval_episodes)
+    summary = run.export(Path(args.out_dir), args.eval_episodes, args.export)
     print(json.dumps(summary))
     return 0
 

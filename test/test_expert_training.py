@@ -15,11 +15,11 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def _train(tmp_path, env_steps):
+def _train(tmp_path, env_steps, *extra):
     return main(['--task', 'hopper', '--env-steps', str(env_steps), '--eval-every', '10025',
                  '--eval-episodes', '20', '--checkpoint-every', '10025', '--threads', '1',
                  '--out-dir', str(tmp_path / 'out'), '--work-dir', str(tmp_path / 'work'),
-                 '--no-progress'])
+                 '--no-progress', *extra])
 
 
 def test_sac_expert_config_trains_every_twin_head():
@@ -35,6 +35,7 @@ def test_train_record_and_resume(tmp_path, capsys):
     record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert record == json.loads((out / 'hopper.json').read_text())
     assert record['env_steps'] == warmup + 50 and record['updates'] == 51
+    assert record['exported'] == 'last' and record['exported_policy_env_steps'] == warmup + 50
     assert len(record['expert_returns']) == record['eval_episodes'] == 20
     assert (out / 'hopper.safetensors').stat().st_size > 0
     with open(out / 'hopper_training.csv') as handle:
@@ -43,3 +44,10 @@ def test_train_record_and_resume(tmp_path, capsys):
     assert _train(tmp_path, warmup + 60) == 0
     assert f'resumed hopper at step {warmup + 50}' in capsys.readouterr().out
     assert json.loads((out / 'hopper.json').read_text())['updates'] == 61
+    last_policy = (out / 'hopper.safetensors').read_bytes()
+    # The best evaluation (the only one, at 10025 steps) survived the checkpoint and resume.
+    assert _train(tmp_path, warmup + 60, '--export', 'best') == 0
+    best = json.loads((out / 'hopper.json').read_text())
+    assert best['exported'] == 'best' and best['exported_policy_env_steps'] == 10025
+    assert best['env_steps'] == warmup + 60
+    assert (out / 'hopper.safetensors').read_bytes() != last_policy
