@@ -3,9 +3,12 @@
 import csv
 import json
 
+from csil_ros.core.config import POLICY_KINDS, PolicyConfig
 from csil_ros.core.data import DemonstrationSet
+from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_from_bytes
 from csil_ros.reference.loop import load_config, main, ReferenceRun
+from csil_ros.reference.results import PretrainLog
 import numpy as np
 import pytest
 import torch
@@ -47,6 +50,21 @@ def test_run_folder_holds_metrics_curve_policy_and_demos(tmp_path, method, capsy
         phases = {row['phase'] for row in csv.DictReader(handle)}
     assert phases == ({'bc', 'critic_pretrain'} if method == 'csil' else {'bc'})
     assert 'BC:' in capsys.readouterr().out
+
+
+def test_pretrain_log_keeps_the_bc_loss_of_every_policy_kind(tmp_path):
+    log = PretrainLog(tmp_path / 'pretrain.csv')
+    obs, action = torch.randn(8, 4), torch.rand(8, 2) * 1.8 - 0.9
+    for step, kind in enumerate(POLICY_KINDS):
+        _, metrics = build_policy(4, 2, PolicyConfig(kind=kind)).bc_loss(obs, action)
+        log.writer('bc')(step, {name: float(value) for name, value in metrics.items()})
+    log.close()
+    with open(tmp_path / 'pretrain.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == len(POLICY_KINDS)
+    for kind, row in zip(POLICY_KINDS, rows):
+        losses = [row[name] for name in ('bc_mse', 'bc_nll', 'bc_flow_matching') if row[name]]
+        assert losses, f'{kind}: no BC loss in pretrain.csv'
 
 
 def test_rerun_resumes_instead_of_starting_over(tmp_path, capsys):

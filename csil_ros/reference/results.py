@@ -25,9 +25,10 @@ class PretrainLog:
         def write(step, metrics):
             row = {'phase': phase, 'step': step, **metrics}
             if self._writer is None:
-                # Both phases' metric names, so one header serves the whole file.
-                names = ['bc_mse', 'bc_nll', 'sq_bellman_error', 'q_mean', 'target_mean',
-                         'critic_action_grad_norm', 'reward_mean']
+                # Both phases' metric names, so one header serves the whole file; BC logs
+                # bc_flow_matching instead of bc_mse and bc_nll for the flow-matching kinds.
+                names = ['bc_mse', 'bc_nll', 'bc_flow_matching', 'sq_bellman_error', 'q_mean',
+                         'target_mean', 'critic_action_grad_norm', 'reward_mean']
                 self._writer = csv.DictWriter(self._handle, ['phase', 'step'] + names,
                                               extrasaction='ignore')
                 self._writer.writeheader()
