@@ -3,7 +3,7 @@
 import math
 
 from core_fixtures import ACTION_DIM, fill_online, OBS_DIM, random_demos, small_config
-from csil_ros.core.config import PolicyConfig
+from csil_ros.core.config import BCConfig, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.flows import (spline_forward, spline_inverse, spline_knots,
                                  spline_parameter_count, SplineFlow)
@@ -144,6 +144,29 @@ def test_likelihood_gradients_reach_the_splines_from_identity():
     loss.backward()
     assert policy.spline_head.linear.weight.grad.abs().sum() > 0
     assert set(metrics) == {'bc_mse', 'bc_nll'} and torch.isclose(metrics['bc_nll'], loss)
+
+
+@pytest.mark.parametrize('kind', KINDS)
+def test_mode_weight_adds_the_deterministic_actions_squared_error(kind):
+    policy = _perturb(_policy(kind))
+    obs, action = torch.randn(64, OBS_DIM), torch.rand(64, ACTION_DIM) - 0.5
+    plain, plain_metrics = policy.bc_loss(obs, action)
+    weighted, metrics = policy.bc_loss(obs, action, BCConfig(flow_mode_weight=10.0))
+    mse = (policy(obs).mode() - action).square().mean()
+    assert torch.isclose(plain, plain_metrics['bc_nll'])
+    assert torch.isclose(weighted, metrics['bc_nll'] + 10.0 * mse)
+    assert torch.isclose(metrics['bc_mse'], mse) and mse > 0
+    # The mode term trains the latent mean path too, not only the splines.
+    policy.zero_grad()
+    (weighted - metrics['bc_nll']).backward()
+    loc = policy.loc_weights if kind == 'flow' else policy.loc_layer.weight
+    assert loc.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize('weight', [-1.0, float('nan'), float('inf')])
+def test_mode_weight_must_be_finite_and_non_negative(weight):
+    with pytest.raises(ValueError, match='flow_mode_weight'):
+        BCConfig(flow_mode_weight=weight)
 
 
 @pytest.mark.parametrize('kind', KINDS)

@@ -14,7 +14,8 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
     Train policy in place with Adam on its BC loss; return the last metrics.
 
     The loss is policy.bc_loss: the faithful loss for the Gaussian policies, the likelihood for
-    the spline flows, the flow-matching regression for the flow-matching policies.
+    the spline flows (plus config.flow_mode_weight x the squared error of their deterministic
+    action), the flow-matching regression for the flow-matching policies.
     on_metrics(step, metrics) is called every log_every steps with float metrics.
     """
     steps = config.steps if steps is None else steps
@@ -24,7 +25,7 @@ def train_bc(policy: torch.nn.Module, demos: DemonstrationReplay, config: BCConf
                mininterval=1.0)
     for step in bar:
         batch = demos.sample(config.batch_size, generator)
-        loss, metrics = policy.bc_loss(batch.observation, batch.action)
+        loss, metrics = policy.bc_loss(batch.observation, batch.action, config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

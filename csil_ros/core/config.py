@@ -94,6 +94,17 @@ class BCConfig:
     steps: int = 25_000  # reference: 25k Adam steps
     batch_size: int = 256
     learning_rate: float = 1e-3
+    # Spline-flow kinds only: weight of mean((T(tanh(loc)) - a)^2), the squared error of the
+    # deterministic action, added to their likelihood loss. 0 is the seed's plain likelihood
+    # (Algorithm 1), which on Hopper fits the rare start-of-episode states with a density whose
+    # latent-mode image is off the data: the deterministic policy falls within 21 steps.
+    flow_mode_weight: float = 0.0
+
+    def __post_init__(self):
+        """Reject a negative or non-finite mode weight here, not as NaN losses in Phase 1."""
+        if not math.isfinite(self.flow_mode_weight) or self.flow_mode_weight < 0.0:
+            raise ValueError(f'bc.flow_mode_weight must be finite and >= 0, got '
+                             f'{self.flow_mode_weight}')
 
 
 @dataclass

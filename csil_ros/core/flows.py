@@ -183,16 +183,21 @@ class SplineParameters(nn.Module):
         return self.linear(features).view(*features.shape[:-1], *self.shape)
 
 
-def likelihood_bc_loss(dist, action: torch.Tensor):
+def likelihood_bc_loss(dist, action: torch.Tensor, mode_weight: float = 0.0):
     """
-    Return the BC loss of a flow policy: mean(-log q(a|s)) (seed Algorithm 1, first line).
+    Return a flow policy's BC loss: mean(-log q(a|s)) + mode_weight * mean((mode - a)^2).
 
-    The faithful loss (squared error of tanh(loc) plus the likelihood of a stop-gradient
-    distribution) does not carry over: the mean path of a flow is not tanh(loc), and a flow
-    fitted by squared error collapses its multimodality onto a mean. bc_mse of the mode is
-    reported for comparison with the Gaussian policies, not trained.
+    The likelihood alone is the seed's (Algorithm 1, first line). The faithful loss (squared
+    error of tanh(loc) plus the likelihood of a stop-gradient distribution) does not carry over:
+    the mean path of a flow is not tanh(loc), and a flow fitted by squared error alone collapses
+    its multimodality onto a mean. The mode term (BCConfig.flow_mode_weight) keeps the density
+    free but pulls the deterministic action T(tanh(loc)) onto the data; at 0, bc_mse is reported
+    for comparison with the Gaussian policies and not trained.
     """
     nll = -dist.log_prob(action).mean()
-    with torch.no_grad():
-        mse = (dist.mode() - action).square().mean()
-    return nll, {'bc_mse': mse, 'bc_nll': nll.detach()}
+    if mode_weight == 0.0:
+        with torch.no_grad():
+            mse = (dist.mode() - action).square().mean()
+        return nll, {'bc_mse': mse, 'bc_nll': nll.detach()}
+    mse = (dist.mode() - action).square().mean()
+    return nll + mode_weight * mse, {'bc_mse': mse.detach(), 'bc_nll': nll.detach()}

@@ -4,13 +4,13 @@ Policies: CSIL's stationary HetStat tanh-Gaussian, SAC's heteroscedastic MLP, an
 A policy is a model, not an algorithm: the same class serves as the actor being finetuned, the
 reward model and the frozen BC reference. Each maps observations to a distribution with
 log_prob, rsample, mode and row indexing (TanhGaussian, or SplineFlow for the flow kinds), and
-has bc_loss(obs, action) -> (loss, metrics) for Phase 1.
+has bc_loss(obs, action, config) -> (loss, metrics) for Phase 1 (config: BCConfig).
 """
 
 import math
 
 from csil_ros.core import losses
-from csil_ros.core.config import MIN_VAR, PolicyConfig
+from csil_ros.core.config import BCConfig, MIN_VAR, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.flow_matching import flow_matching_loss, FlowMatchingDistribution
 from csil_ros.core.flows import likelihood_bc_loss, SplineFlow, SplineParameters
@@ -150,7 +150,7 @@ class HetStatPolicy(nn.Module):
             torch.sqrt(MIN_VAR + self.variance(f.detach())))
         return loc, TanhGaussian(loc.detach(), cut_scale)
 
-    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
         """Return the faithful BC loss and its metrics (csil-implementation.md, Phase 1)."""
         return losses.faithful_bc_loss(*self.faithful(obs), action)
 
@@ -186,8 +186,8 @@ class MLPPolicy(nn.Module):
         loc = self.loc_layer(h)
         return loc, TanhGaussian(loc.detach(), self._scale(h.detach()))
 
-    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
-        """Return the faithful BC loss and its metrics, as for HetStat."""
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
+        """Return the faithful BC loss and its metrics, as for HetStat (no weights to set)."""
         return losses.faithful_bc_loss(*self.faithful(obs), action)
 
 
@@ -211,9 +211,10 @@ class StationaryFlowPolicy(HetStatPolicy):
         return SplineFlow.from_parameters(self._head(f, f), self.spline_head(f),
                                           self.config.flow_bins)
 
-    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
-        """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
-        return likelihood_bc_loss(self(obs), action)
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
+        """Return the likelihood BC loss, plus config.flow_mode_weight x the mode's error."""
+        config = config or BCConfig()
+        return likelihood_bc_loss(self(obs), action, config.flow_mode_weight)
 
 
 class FlowMLPPolicy(MLPPolicy):
@@ -230,9 +231,10 @@ class FlowMLPPolicy(MLPPolicy):
         base = TanhGaussian(self.loc_layer(h), self._scale(h))
         return SplineFlow.from_parameters(base, self.spline_head(h), self.config.flow_bins)
 
-    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
-        """Return the maximum-likelihood BC loss (flows.likelihood_bc_loss)."""
-        return likelihood_bc_loss(self(obs), action)
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
+        """Return the likelihood BC loss, plus config.flow_mode_weight x the mode's error."""
+        config = config or BCConfig()
+        return likelihood_bc_loss(self(obs), action, config.flow_mode_weight)
 
 
 class FlowMatchingPolicy(nn.Module):
@@ -294,8 +296,8 @@ class FlowMatchingPolicy(nn.Module):
                                         self.config.flow_matching_steps, self._prior_std,
                                         trainable)
 
-    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor):
-        """Return the conditional flow-matching loss (not the likelihood)."""
+    def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
+        """Return the conditional flow-matching loss (not the likelihood; no weights to set)."""
         return flow_matching_loss(self.velocity, self.context(obs), action, self._prior_std)
 
 
