@@ -203,9 +203,9 @@ learner:
       # Adam learning rate of BC, per step. Range 0.0 .. 1.0. Default: 0.001. Read-only.
       learning_rate: 0.001
       # spline-flow kinds only: weight of the squared error of the deterministic action added to
-      # the likelihood BC loss (0 = the seed's plain likelihood), unitless. Range 0.0 .. 1000000.0.
-      # Default: 0.0. Read-only.
-      flow_mode_weight: 0.0
+      # the likelihood BC loss (0 = the seed's plain likelihood; without it a Hopper flow fell
+      # within 21 steps), unitless. Range 0.0 .. 1000000.0. Default: 10.0. Read-only.
+      flow_mode_weight: 10.0
     critic_pretrain:
       # SARSA critic pretraining steps on the demonstrations, steps (coherent methods only). Range
       # 0 .. 2147483647. Default: 5000. Read-only.

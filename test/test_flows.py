@@ -140,7 +140,8 @@ def test_samples_are_reparameterised_and_their_log_prob_is_exact(kind):
 
 def test_likelihood_gradients_reach_the_splines_from_identity():
     policy = _policy('flow')
-    loss, metrics = policy.bc_loss(torch.randn(64, OBS_DIM), torch.rand(64, ACTION_DIM) - 0.5)
+    loss, metrics = policy.bc_loss(torch.randn(64, OBS_DIM), torch.rand(64, ACTION_DIM) - 0.5,
+                                   BCConfig(flow_mode_weight=0.0))
     loss.backward()
     assert policy.spline_head.linear.weight.grad.abs().sum() > 0
     assert set(metrics) == {'bc_mse', 'bc_nll'} and torch.isclose(metrics['bc_nll'], loss)
@@ -150,7 +151,7 @@ def test_likelihood_gradients_reach_the_splines_from_identity():
 def test_mode_weight_adds_the_deterministic_actions_squared_error(kind):
     policy = _perturb(_policy(kind))
     obs, action = torch.randn(64, OBS_DIM), torch.rand(64, ACTION_DIM) - 0.5
-    plain, plain_metrics = policy.bc_loss(obs, action)
+    plain, plain_metrics = policy.bc_loss(obs, action, BCConfig(flow_mode_weight=0.0))
     weighted, metrics = policy.bc_loss(obs, action, BCConfig(flow_mode_weight=10.0))
     mse = (policy(obs).mode() - action).square().mean()
     assert torch.isclose(plain, plain_metrics['bc_nll'])

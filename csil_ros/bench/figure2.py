@@ -60,9 +60,11 @@ def policy_config(kind: str, width: int, features: int) -> PolicyConfig:
 def train(kind: str, demos, steps: int, width: int = 256, features: int = 256,
           batch_size: int = 256, seed: int = 0):
     """Return (initial policy, trained policy) of one class after BC on demos."""
+    # The seed's figure fits the flows by likelihood alone (flow_mode_weight 0), and so does
+    # this one: the mode term would pull a bimodal fit's deterministic action onto the mean.
+    bc = BCConfig(steps=steps, batch_size=batch_size, flow_mode_weight=0.0)
     config = LearnerConfig(method='bc', policy=policy_config(kind, width, features),
-                           critic=CriticConfig(hidden_size=8),
-                           bc=BCConfig(steps=steps, batch_size=batch_size), seed=seed,
+                           critic=CriticConfig(hidden_size=8), bc=bc, seed=seed,
                            torch_threads=1)
     learner = Learner(1, 1, config, demos)
     initial = Learner(1, 1, config, demos).policy  # same seed: the same initial weights

@@ -97,8 +97,12 @@ class BCConfig:
     # Spline-flow kinds only: weight of mean((T(tanh(loc)) - a)^2), the squared error of the
     # deterministic action, added to their likelihood loss. 0 is the seed's plain likelihood
     # (Algorithm 1), which on Hopper fits the rare start-of-episode states with a density whose
-    # latent-mode image is off the data: the deterministic policy falls within 21 steps.
-    flow_mode_weight: float = 0.0
+    # latent-mode image is off the data: its deterministic policy fell within 21 steps (return
+    # 24 over 20 episodes, 10 demos, 25k steps); weight 10 gave 1923, and on push 0.36 success
+    # against 0.34 unweighted (README, "Expressive policy classes"). The price: with a
+    # multimodal demonstrator the deterministic action is pulled toward the conditional mean
+    # (the density stays multimodal); bench figure2 sets 0, as the seed's figure does.
+    flow_mode_weight: float = 10.0
 
     def __post_init__(self):
         """Reject a negative or non-finite mode weight here, not as NaN losses in Phase 1."""

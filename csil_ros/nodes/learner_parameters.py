@@ -62,7 +62,8 @@ FIELD_DOCS = {
     'bc.learning_rate': ('Adam learning rate of BC, per step', UNIT_RATE),
     'bc.flow_mode_weight': ('spline-flow kinds only: weight of the squared error of the '
                             'deterministic action added to the likelihood BC loss (0 = the '
-                            "seed's plain likelihood), unitless", (0.0, 1e6)),
+                            "seed's plain likelihood; without it a Hopper flow fell within 21 "
+                            'steps), unitless', (0.0, 1e6)),
     'critic_pretrain.steps': ('SARSA critic pretraining steps on the demonstrations, steps '
                               '(coherent methods only)', (0, INT_MAX)),
     'critic_pretrain.batch_size': ('demonstration transitions per critic pretraining step, '
