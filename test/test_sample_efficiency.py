@@ -10,7 +10,7 @@ keyed by method and kind, resumed from folders made here without training).
 import json
 
 from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
-                                              run_label)
+                                              run_label, wall_per_100k_env_steps)
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
@@ -31,6 +31,15 @@ def test_cell_summary_quartiles():
     assert cell['bc_median'] == 0.3
     assert cell['final_q25'] == pytest.approx(np.percentile([0.5, 0.7, 0.9], 25))
     assert cell['highest_q25'] == pytest.approx(np.percentile([0.5, 0.7, 0.9], 25))
+
+
+def test_wall_per_100k_steps_counts_only_the_finetuning():
+    rows = [{'env_steps': 0, 'eval_success_rate': 0.3},  # BC's level: no wall, no updates
+            {'env_steps': 2000, 'updates': 1, 'wall_s': 10.0},
+            {'env_steps': 4000, 'updates': 2001, 'wall_s': 210.0},
+            {'env_steps': 6000, 'updates': 4001, 'wall_s': 410.0}]
+    assert wall_per_100k_env_steps(rows) == pytest.approx(1e4)  # 400 s per 4000 steps
+    assert wall_per_100k_env_steps(rows[:2]) is None
 
 
 def test_override_parsing():
@@ -54,6 +63,12 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
     finals = [json.loads((tmp_path / 'push' / 'd10' / 'csil' / f's{s}' / 'metrics.json')
                          .read_text())['evaluations'][-1]['eval_success_rate'] for s in (0, 1)]
     assert cell['final_median'] == pytest.approx(np.median(finals))
+    walls = []
+    for seed in (0, 1):
+        rows = json.loads((tmp_path / 'push' / 'd10' / 'csil' / f's{seed}' / 'metrics.json')
+                          .read_text())['evaluations']  # at 200 (1 update) and 400 (201)
+        walls.append(1e5 / 200 * (rows[-1]['wall_s'] - rows[0]['wall_s']))
+    assert cell['wall_s_per_100k_env_steps'] == pytest.approx(np.median(walls)) and walls[0] > 0
     assert (tmp_path / 'push_d10.png').stat().st_size > 10_000
     assert main(args) == 0
     assert 'running' not in capsys.readouterr().out

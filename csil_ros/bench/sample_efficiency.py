@@ -22,7 +22,8 @@ BC is the deployed starting point: its level is each run's first evaluation (wei
 normalised returns (R - R_random) / (R_expert - R_random) with the recorded returns of
 sim_bridge/experts/<task>.json. Summaries per cell, over seeds: the final evaluation's median
 and quartiles, and the paper's "highest 25th percentile during learning" (the maximum over
-evaluations of the across-seed 25th percentile).
+evaluations of the across-seed 25th percentile). Compute per cell: the median over seeds of
+the wall seconds per 100k collected steps once updates run (wall_s_per_100k_env_steps).
 """
 
 import argparse
@@ -172,6 +173,21 @@ def load_rows(run_dir: Path) -> list:
              'eval_return_mean': bc['return_mean'], 'eval_return_std': bc['return_std']}] + rows
 
 
+def wall_per_100k_env_steps(rows: list):
+    """
+    Return a run's wall seconds per 100k collected steps once updates run, or None.
+
+    The slope of wall time over environment steps between the first and the last evaluation
+    after the first update (one update per step from there, evaluations included): what 100k
+    steps of finetuning cost on the machine that ran it. BC and critic pretraining are not in it.
+    """
+    timed = [row for row in rows if row.get('wall_s') is not None and row.get('updates', 0) >= 1]
+    if len(timed) < 2 or timed[-1]['env_steps'] == timed[0]['env_steps']:
+        return None
+    seconds = float(timed[-1]['wall_s']) - float(timed[0]['wall_s'])
+    return 1e5 * seconds / (timed[-1]['env_steps'] - timed[0]['env_steps'])
+
+
 def cell_summary(curves: dict) -> dict:
     """Summarise one (task, demos, method) cell: {seed: [(steps, score)]} over seeds."""
     steps = sorted(set.intersection(*({s for s, _ in c} for c in curves.values())))
@@ -217,7 +233,7 @@ def main(argv=None) -> int:
         for demos in args.demos:
             cells = {}
             for label, method, kind in runs:
-                curves = {}
+                curves, walls = {}, []
                 overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
                     run_dir = results / task / f'd{demos}' / label / f's{seed}'
@@ -228,13 +244,18 @@ def main(argv=None) -> int:
                         rows = runner(task, method, demos, seed, args.env_steps, run_dir,
                                       overrides)
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
-                cell = cells[label] = {'policy_kind': kind, **cell_summary(curves)}
+                    walls.append(wall_per_100k_env_steps(rows))
+                known = [wall for wall in walls if wall is not None]
+                cell = cells[label] = {
+                    'policy_kind': kind, **cell_summary(curves),
+                    'wall_s_per_100k_env_steps': float(np.median(known)) if known else None}
                 aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
                                            'label': label, **cell})
                 print(f'{task} d{demos} {label}: BC {cell["bc_median"]:.2f} -> final median '
                       f'{cell["final_median"]:.2f} (IQR {cell["final_q25"]:.2f}-'
-                      f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}',
-                      flush=True)
+                      f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}'
+                      + (f', {np.median(known) / 3600:.2f} h per 100k steps'
+                         if known else ''), flush=True)
             plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
