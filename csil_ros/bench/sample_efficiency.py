@@ -254,7 +254,7 @@ def main(argv=None) -> int:
                 print(f'{task} d{demos} {label}: BC {cell["bc_median"]:.2f} -> final median '
                       f'{cell["final_median"]:.2f} (IQR {cell["final_q25"]:.2f}-'
                       f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}'
-                      + (f', {np.median(known) / 3600:.2f} h per 100k steps'
+                      + (f', {cell["wall_s_per_100k_env_steps"] / 3600:.2f} h per 100k steps'
                          if known else ''), flush=True)
             plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
     results.mkdir(parents=True, exist_ok=True)

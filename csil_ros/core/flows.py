@@ -195,9 +195,6 @@ def likelihood_bc_loss(dist, action: torch.Tensor, mode_weight: float = 0.0):
     for comparison with the Gaussian policies and not trained.
     """
     nll = -dist.log_prob(action).mean()
-    if mode_weight == 0.0:
-        with torch.no_grad():
-            mse = (dist.mode() - action).square().mean()
-        return nll, {'bc_mse': mse, 'bc_nll': nll.detach()}
-    mse = (dist.mode() - action).square().mean()
+    with torch.set_grad_enabled(torch.is_grad_enabled() and mode_weight > 0.0):
+        mse = (dist.mode() - action).square().mean()
     return nll + mode_weight * mse, {'bc_mse': mse.detach(), 'bc_nll': nll.detach()}

@@ -47,13 +47,14 @@ def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
 
-    Hopper's bag is bundled; for the others, `csil-ros train-expert --task <task>`, then
-    `csil-ros record-demos --task <task> -o sim_bridge/bags/<task>_demos_mcap`; until then the
-    replay node exits at start saying so.
+    Hopper's and HalfCheetah's bags are bundled; for the others, `csil-ros train-expert --task
+    <task>`, then `csil-ros record-demos --task <task> -o sim_bridge/bags/<task>_demos_mcap`;
+    until then the replay node exits at start saying so.
     """
     return (f'CSIL finetuning on {title} from 10 demonstrations of a SAC expert.', {
-        # 100k steps with CSIL's ~30 updates/s on 2 cores (README) take about an hour plus
-        # 25k BC steps and the evaluations: room for both, and for BC before the first weights.
+        # 100k steps at CSIL's measured 9.4 updates/s on one thread (README, "Compute") take
+        # about 3 h through the reference loop, ~3.3 h through the node suite, plus 25k BC
+        # steps (~9 min): the 4 h timeout has room for both, and for BC before the first weights.
         'experiment': {'timeout_s': 14400.0, 'startup_timeout_s': 1800.0},
         'sim_bridge': {'task': task, 'mode': 'lockstep'},
         'replay': {'bags': [f'sim_bridge/bags/{task}_demos_mcap'], 'contract': task,
