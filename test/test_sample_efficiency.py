@@ -74,6 +74,28 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
     assert 'running' not in capsys.readouterr().out
 
 
+def test_no_run_aggregates_unfinished_runs_from_their_progress(tmp_path, capsys):
+    """--no-run reads an unfinished run's progress.json, lists its seed, and runs nothing."""
+    def args(*seeds):
+        return ['--transport', 'reference', '--methods', 'csil', '--seeds', *seeds,
+                '--env-steps', '400', '--results', str(tmp_path), '--json'] + TINY
+    assert main(args('0')) == 0
+    run_dir = tmp_path / 'push' / 'd10' / 'csil' / 's0'
+    progress = json.loads((run_dir / 'progress.json').read_text())
+    metrics = json.loads((run_dir / 'metrics.json').read_text())
+    assert progress['evaluations'] == metrics['evaluations'] and progress['bc'] == metrics['bc']
+    assert progress['env_steps_budget'] == 400
+    (run_dir / 'summary.json').unlink()  # as a run stopped before its budget leaves it
+    capsys.readouterr()
+    assert main(args('0', '1') + ['--no-run']) == 0
+    out = capsys.readouterr().out
+    assert 'running' not in out and 'seeds [0] unfinished' in out
+    (cell,) = json.loads(out.strip().splitlines()[-1])['cells']
+    assert cell['seeds'] == [0] and cell['unfinished_seeds'] == [0]  # seed 1: no folder
+    assert cell['env_steps'] == [0, 200, 400]
+    assert cell['final_median'] == metrics['evaluations'][-1]['eval_success_rate']
+
+
 def test_runs_are_keyed_by_method_and_actual_policy_kind():
     """One label per (method, kind the learner trains); the method alone for its own kind."""
     assert run_label('csil', 'hetstat') == 'csil' and run_label('csil_mlp', 'mlp') == 'csil_mlp'

@@ -11,6 +11,10 @@ will; results go to one folder:
     <results>/aggregate.json                     every cell's curves and summary figures
     <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
 
+`--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
+reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
+runs can be looked at while they go; such cells list `unfinished_seeds`.
+
 The label is the method, with `-<kind>` appended when the run's policy kind is not the method's
 own (hetstat; mlp for csil_mlp): `--policy-kinds hetstat flow` runs csil/ and csil-flow/. The
 kind comes from `--policy-kinds`, else from the experiment file and `--set
@@ -157,14 +161,15 @@ def finished(run_dir: Path, kind: str) -> bool:
     return True
 
 
-def load_rows(run_dir: Path) -> list:
+def load_rows(run_dir: Path, name: str = 'metrics.json') -> list:
     """
-    Return a finished run's evaluation rows, BC's level first (env_steps 0).
+    Return a run's evaluation rows, BC's level first (env_steps 0).
 
-    The experiment runner's first evaluation is BC's; the reference loop keeps BC's level
-    apart (metrics.json 'bc'), so it is put in front.
+    name: metrics.json (a finished run) or progress.json (the reference loop's evaluations so
+    far). The experiment runner's first evaluation is BC's; the reference loop keeps BC's level
+    apart ('bc'), so it is put in front.
     """
-    metrics = json.loads((run_dir / 'metrics.json').read_text())
+    metrics = json.loads((run_dir / name).read_text())
     rows = metrics['evaluations']
     if rows and rows[0]['env_steps'] == 0:
         return rows
@@ -221,6 +226,10 @@ def main(argv=None) -> int:
                         type=parse_override, metavar='SECTION.NAME=VALUE',
                         help='override a parameter of the experiment file, e.g. '
                         'learner.bc.steps=2000 (repeatable)')
+    parser.add_argument('--no-run', action='store_true',
+                        help='run nothing: aggregate and plot the finished runs and the '
+                        'evaluations so far of unfinished ones (their seeds are listed as '
+                        'unfinished_seeds; a cell is cut to the steps all its seeds reached)')
     parser.add_argument('--json', action='store_true')
     args = parser.parse_args(argv)
     results = Path(args.results)
@@ -233,21 +242,28 @@ def main(argv=None) -> int:
         for demos in args.demos:
             cells = {}
             for label, method, kind in runs:
-                curves, walls = {}, []
+                curves, walls, unfinished = {}, [], []
                 overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
                     run_dir = results / task / f'd{demos}' / label / f's{seed}'
                     if finished(run_dir, kind):
                         rows = load_rows(run_dir)
+                    elif args.no_run:
+                        if not (run_dir / 'progress.json').is_file():
+                            continue
+                        rows = load_rows(run_dir, 'progress.json')
+                        unfinished.append(seed)
                     else:
                         print(f'running {task} d{demos} {label} seed {seed} ...', flush=True)
                         rows = runner(task, method, demos, seed, args.env_steps, run_dir,
                                       overrides)
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
                     walls.append(wall_per_100k_env_steps(rows))
+                if not curves:
+                    continue
                 known = [wall for wall in walls if wall is not None]
                 cell = cells[label] = {
-                    'policy_kind': kind, **cell_summary(curves),
+                    'policy_kind': kind, **cell_summary(curves), 'unfinished_seeds': unfinished,
                     'wall_s_per_100k_env_steps': float(np.median(known)) if known else None}
                 aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
                                            'label': label, **cell})
@@ -255,8 +271,10 @@ def main(argv=None) -> int:
                       f'{cell["final_median"]:.2f} (IQR {cell["final_q25"]:.2f}-'
                       f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}'
                       + (f', {cell["wall_s_per_100k_env_steps"] / 3600:.2f} h per 100k steps'
-                         if known else ''), flush=True)
-            plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
+                         if known else '')
+                      + (f', seeds {unfinished} unfinished' if unfinished else ''), flush=True)
+            if cells:
+                plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
     if args.json:

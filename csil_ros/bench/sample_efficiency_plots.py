@@ -13,15 +13,18 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
     """
     Median and quartile band per label against env steps, BC's median level dashed.
 
-    One BC level per policy kind (cell['policy_kind']): each kind has its own BC policy.
+    One BC level per policy kind (cell['policy_kind']): each kind has its own BC policy. The
+    legend counts a cell's seeds and, of them, the unfinished runs (`--no-run` aggregates).
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     bc_levels = defaultdict(list)
     for label, cell in cells.items():
         steps = cell['env_steps']
+        unfinished = len(cell.get('unfinished_seeds', []))
+        count = f'n={len(cell["seeds"])}' + (f', {unfinished} unfinished' if unfinished else '')
         line, = ax.plot(steps, cell['median'], marker='o', markersize=3,
-                        label=f'{label} (n={len(cell["seeds"])})')
+                        label=f'{label} ({count})')
         ax.fill_between(steps, cell['q25'], cell['q75'], color=line.get_color(), alpha=0.2)
         bc_levels[cell.get('policy_kind')].append(cell['bc_median'])
     styles = ['--', ':', '-.', (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 3))]

@@ -144,6 +144,7 @@ class ReferenceRun:
             self.learner.pretrain_policy(progress=self.progress, on_metrics=log.writer('bc'))
         self.bc_level = self._evaluate()
         self._log(f'BC policy: {self._score(self.bc_level)}')
+        self._write_progress()
         if self.config.method != 'bc':
             self.learner.start_finetuning()
             if self.learner.coherent:
@@ -206,8 +207,12 @@ class ReferenceRun:
                'policy_version': self.learner.counters['updates'], 'evaluation': evaluation,
                'learner': metrics_to_floats(metrics) if metrics else {}}
         self.history.append(row)
+        self._write_progress()
         self._log(f'step {self.env_steps}: {self._score(evaluation)} '
                   f'({row["updates"]} updates, {wall_s:.0f} s)')
+
+    def _write_progress(self):
+        results.write_progress(self.run_dir, self.bc_level, self.history, self.config.env_steps)
 
     def save_checkpoint(self):
         """Write learner (with online replay) and loop state atomically."""
@@ -224,6 +229,7 @@ class ReferenceRun:
         self.env_steps, self.wall_offset = int(loop['env_steps']), float(loop['wall_offset'])
         self.history = json.loads(loop['history'])
         self.bc_level = json.loads(loop['bc_level'])
+        self._write_progress()  # a run started before progress.json existed gets one here
 
     def finish(self) -> dict:
         """Write metrics, the learning curve and the final policy; return the summary."""

@@ -1,7 +1,8 @@
-"""Run-folder outputs of an experiment: metrics CSV and JSON, and the learning-curve PNG."""
+"""Run-folder outputs of an experiment: progress and metrics files, the learning-curve PNG."""
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import matplotlib
@@ -49,6 +50,19 @@ def write_metrics(run_dir: Path, history: list, summary: dict) -> None:
         writer.writerows(history)
     with open(run_dir / 'metrics.json', 'w') as handle:
         json.dump({**summary, 'evaluations': history}, handle, indent=2)
+
+
+def write_progress(run_dir: Path, bc_level: dict, history: list, env_steps_budget: int) -> None:
+    """
+    Write progress.json: BC's level and the evaluations so far, replaced atomically.
+
+    Long runs (hours per locomotion seed here) can be looked at, and aggregated by `csil-ros
+    bench sample-efficiency --no-run`, before metrics.json exists.
+    """
+    tmp = run_dir / 'progress.json.tmp'
+    tmp.write_text(json.dumps({'env_steps_budget': env_steps_budget, 'bc': bc_level,
+                               'evaluations': history}))
+    os.replace(tmp, run_dir / 'progress.json')
 
 
 def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
