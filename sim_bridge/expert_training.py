@@ -24,6 +24,7 @@ import time
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from csil_ros.core.config import CriticConfig, LearnerConfig, PolicyConfig, ReplayConfig
 from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.core.stop_request import RunStopped, StopRequest
 from csil_ros.reference.rollouts import evaluate
 import numpy as np
 from sim_bridge.tasks import GYM_IDS, make_task
@@ -108,51 +109,58 @@ class ExpertTraining:
         return self.learner.act(obs, deterministic=True)
 
     def train(self, env_steps: int, eval_every: int, checkpoint_every: int, progress: bool):
-        """Interact and update (one update per step after the random warm-up)."""
+        """
+        Interact and update (one update per step after the random warm-up).
+
+        SIGINT or SIGTERM stops it after the current step with a checkpoint (RunStopped).
+        """
         start = time.time() - self.wall
         obs, _ = self.env.reset(seed=self.seed * 100_000 + self.episodes)
         warmup = self.learner.config.replay.min_online_transitions
         bar = tqdm(total=env_steps, initial=self.env_steps, desc=f'SAC {self.task}',
                    unit='step', disable=not progress, mininterval=2.0)
         metrics = {}
-        while self.env_steps < env_steps:
-            if self.learner.online_replay.inserted < warmup:
-                action = self.rng.uniform(-1.0, 1.0, self.env.action_space.shape)
-            else:
-                action = self.learner.act(obs)
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            self.learner.online_replay.add(obs, action, reward, next_obs, terminated)
-            obs = next_obs
-            if terminated or truncated:
-                self.episodes += 1
-                obs, _ = self.env.reset(seed=self.seed * 100_000 + self.episodes)
-            self.env_steps += 1
-            bar.update(1)
-            if self.learner.ready_to_update():
-                metrics = self.learner.update()
-            if self.env_steps % eval_every == 0:
-                result = evaluate(self.eval_env, self.act_deterministic, 5, EVAL_SEED)
-                logged = {k: round(v, 4) for k, v in metrics_to_floats(metrics).items()
-                          if k in LOGGED_METRICS}
-                self.history.append({'env_steps': self.env_steps,
+        with StopRequest() as stop:
+            while self.env_steps < env_steps and not stop:
+                if self.learner.online_replay.inserted < warmup:
+                    action = self.rng.uniform(-1.0, 1.0, self.env.action_space.shape)
+                else:
+                    action = self.learner.act(obs)
+                next_obs, reward, terminated, truncated, _ = self.env.step(action)
+                self.learner.online_replay.add(obs, action, reward, next_obs, terminated)
+                obs = next_obs
+                if terminated or truncated:
+                    self.episodes += 1
+                    obs, _ = self.env.reset(seed=self.seed * 100_000 + self.episodes)
+                self.env_steps += 1
+                bar.update(1)
+                if self.learner.ready_to_update():
+                    metrics = self.learner.update()
+                if self.env_steps % eval_every == 0:
+                    result = evaluate(self.eval_env, self.act_deterministic, 5, EVAL_SEED)
+                    logged = {k: round(v, 4) for k, v in metrics_to_floats(metrics).items()
+                              if k in LOGGED_METRICS}
+                    self.history.append({'env_steps': self.env_steps,
+                                         'return_mean': result['return_mean'],
+                                         'return_std': result['return_std'],
+                                         'wall_s': round(time.time() - start, 1), **logged})
+                    if self.best is None or result['return_mean'] > self.best['return_mean']:
+                        self.best = {'env_steps': self.env_steps,
                                      'return_mean': result['return_mean'],
-                                     'return_std': result['return_std'],
-                                     'wall_s': round(time.time() - start, 1), **logged})
-                if self.best is None or result['return_mean'] > self.best['return_mean']:
-                    self.best = {'env_steps': self.env_steps,
-                                 'return_mean': result['return_mean'],
-                                 'policy': self.learner.export_policy(
-                                     self.learner.counters['updates'])}
-                bar.set_postfix(ret=f'{result["return_mean"]:.0f}')
-                tqdm.write(f'{self.task} step {self.env_steps}: return '
-                           f'{result["return_mean"]:.1f} +- {result["return_std"]:.1f} '
-                           + ' '.join(f'{k} {v:.3g}' for k, v in logged.items()))
-            if self.env_steps % checkpoint_every == 0:
-                self.wall = time.time() - start
-                self.save()
+                                     'policy': self.learner.export_policy(
+                                         self.learner.counters['updates'])}
+                    bar.set_postfix(ret=f'{result["return_mean"]:.0f}')
+                    tqdm.write(f'{self.task} step {self.env_steps}: return '
+                               f'{result["return_mean"]:.1f} +- {result["return_std"]:.1f} '
+                               + ' '.join(f'{k} {v:.3g}' for k, v in logged.items()))
+                if self.env_steps % checkpoint_every == 0:
+                    self.wall = time.time() - start
+                    self.save()
         bar.close()
         self.wall = time.time() - start
         self.save()
+        if stop:
+            raise RunStopped(stop.signum, self.env_steps, env_steps, self.work_dir)
 
     def exported_policy(self, which: str):
         """Return (policy bytes, env steps it was trained for) of the 'last' or 'best' policy."""
@@ -210,7 +218,11 @@ def main(argv=None) -> int:
     run = ExpertTraining(args.task, args.seed, args.threads, work_dir)
     if run.restore():
         print(f'resumed {args.task} at step {run.env_steps}', flush=True)
-    run.train(args.env_steps, args.eval_every, args.checkpoint_every, not args.no_progress)
+    try:
+        run.train(args.env_steps, args.eval_every, args.checkpoint_every, not args.no_progress)
+    except RunStopped as stopped:
+        print(f'csil-ros train-expert: {stopped}', file=sys.stderr)
+        return stopped.exit_code
     summary = run.export(Path(args.out_dir), args.eval_episodes, args.export)
     print(json.dumps(summary))
     return 0

@@ -33,11 +33,13 @@ the wall seconds per 100k collected steps once updates run (wall_s_per_100k_env_
 import argparse
 import json
 from pathlib import Path
+import sys
 
 from csil_ros.bench.sample_efficiency_plots import plot_cell
 from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
+from csil_ros.core.stop_request import RunStopped
 from csil_ros.experiment.config_files import CONFIG_DIR
 from csil_ros.experiment.runner import Experiment, ExperimentSettings, load_parameter_file
 from csil_ros.importer.cli import import_demonstrations
@@ -205,33 +207,8 @@ def cell_summary(curves: dict) -> dict:
             'final_q75': float(q75[-1]), 'highest_q25': float(q25.max())}
 
 
-def main(argv=None) -> int:
-    """Run (or resume) the grid, aggregate, plot; --json prints the aggregate last."""
-    parser = argparse.ArgumentParser(prog='csil-ros bench sample-efficiency',
-                                     description=__doc__.strip().splitlines()[0],
-                                     epilog=__doc__.split('\n\n', 1)[1],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--tasks', nargs='+', default=['push'])
-    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
-    parser.add_argument('--policy-kinds', nargs='+', choices=POLICY_KINDS,
-                        help='policy classes (learner.policy.kind) per method (default: the '
-                        'kind of the experiment file)')
-    parser.add_argument('--demos', nargs='+', type=int, default=[10])
-    parser.add_argument('--seeds', nargs='+', type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument('--env-steps', type=int, default=0,
-                        help="collected steps per run (0: the experiment file's budget)")
-    parser.add_argument('--transport', choices=('ros', 'reference'), default='ros')
-    parser.add_argument('--results', default='runs/sample_efficiency')
-    parser.add_argument('--set', dest='overrides', action='append', default=[],
-                        type=parse_override, metavar='SECTION.NAME=VALUE',
-                        help='override a parameter of the experiment file, e.g. '
-                        'learner.bc.steps=2000 (repeatable)')
-    parser.add_argument('--no-run', action='store_true',
-                        help='run nothing: aggregate and plot the finished runs and the '
-                        'evaluations so far of unfinished ones (their seeds are listed as '
-                        'unfinished_seeds; a cell is cut to the steps all its seeds reached)')
-    parser.add_argument('--json', action='store_true')
-    args = parser.parse_args(argv)
+def run_grid(args) -> dict:
+    """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
     runner = run_ros if args.transport == 'ros' else run_reference
     aggregate = {'transport': args.transport, 'cells': []}
@@ -275,6 +252,42 @@ def main(argv=None) -> int:
                       + (f', seeds {unfinished} unfinished' if unfinished else ''), flush=True)
             if cells:
                 plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
+    return aggregate
+
+
+def main(argv=None) -> int:
+    """Run (or resume) the grid, aggregate, plot; --json prints the aggregate last."""
+    parser = argparse.ArgumentParser(prog='csil-ros bench sample-efficiency',
+                                     description=__doc__.strip().splitlines()[0],
+                                     epilog=__doc__.split('\n\n', 1)[1],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', nargs='+', default=['push'])
+    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
+    parser.add_argument('--policy-kinds', nargs='+', choices=POLICY_KINDS,
+                        help='policy classes (learner.policy.kind) per method (default: the '
+                        'kind of the experiment file)')
+    parser.add_argument('--demos', nargs='+', type=int, default=[10])
+    parser.add_argument('--seeds', nargs='+', type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument('--env-steps', type=int, default=0,
+                        help="collected steps per run (0: the experiment file's budget)")
+    parser.add_argument('--transport', choices=('ros', 'reference'), default='ros')
+    parser.add_argument('--results', default='runs/sample_efficiency')
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        type=parse_override, metavar='SECTION.NAME=VALUE',
+                        help='override a parameter of the experiment file, e.g. '
+                        'learner.bc.steps=2000 (repeatable)')
+    parser.add_argument('--no-run', action='store_true',
+                        help='run nothing: aggregate and plot the finished runs and the '
+                        'evaluations so far of unfinished ones (their seeds are listed as '
+                        'unfinished_seeds; a cell is cut to the steps all its seeds reached)')
+    parser.add_argument('--json', action='store_true')
+    args = parser.parse_args(argv)
+    try:
+        aggregate = run_grid(args)
+    except RunStopped as stopped:
+        print(f'csil-ros bench sample-efficiency: {stopped}', file=sys.stderr)
+        return stopped.exit_code
+    results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
     if args.json:

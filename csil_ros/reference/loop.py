@@ -24,6 +24,7 @@ from csil_ros.core.config import (GAUSSIAN_KINDS, learner_config_from_dict, Lear
                                   METHODS)
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.core.stop_request import RunStopped, StopRequest
 from csil_ros.reference import results
 from csil_ros.reference.rollouts import collect_demonstrations, evaluate
 import numpy as np
@@ -161,7 +162,11 @@ class ReferenceRun:
         tqdm.write(text) if self.progress else print(text, flush=True)
 
     def train(self):
-        """Online interaction, one update per environment step, periodic evaluation."""
+        """
+        Online interaction, one update per environment step, periodic evaluation.
+
+        SIGINT or SIGTERM stops it after the current step with a checkpoint (RunStopped).
+        """
         cfg, start = self.config, time.time() - self.wall_offset
         obs, _ = self.env.reset(seed=cfg.seed * 1000 + 500_000 + self.env_steps)
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, desc=f'{cfg.method} online',
@@ -171,33 +176,38 @@ class ReferenceRun:
         # Updates start after min_online_transitions environment steps, as the node suite's
         # rate limiter counts them (chunk transitions are fewer: windows cut by time limits).
         warm_up = max(1, cfg.learner.replay.min_online_transitions)
-        while self.env_steps < cfg.env_steps:
-            action = self.actions.pop()
-            if action is None:
-                action = self.actions.start(self._explore(obs))
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            chunks = self.chunks.add([0], [episode], [step], [obs], [action], [reward],
-                                     [next_obs], [terminated], [truncated])
-            if len(chunks):
-                self.learner.online_replay.add(chunks.observation, chunks.action, chunks.reward,
-                                               chunks.next_observation, chunks.terminal)
-            obs, step = next_obs, step + 1
-            if terminated or truncated:
-                obs, _ = self.env.reset()
-                self.actions.clear()
-                episode, step = episode + 1, 0
-            self.env_steps += 1
-            bar.update(1)
-            if self.env_steps >= warm_up and len(self.learner.online_replay):
-                metrics = self.learner.update()
-            if self.env_steps % cfg.eval_every == 0 or self.env_steps == cfg.env_steps:
-                self._record(self._evaluate(), time.time() - start, metrics)
-                bar.set_postfix_str(self._score(self.history[-1]['evaluation']))
-            if self.env_steps % cfg.checkpoint_every == 0:
-                self.wall_offset = time.time() - start
-                self.save_checkpoint()
+        with StopRequest() as stop:
+            while self.env_steps < cfg.env_steps and not stop:
+                action = self.actions.pop()
+                if action is None:
+                    action = self.actions.start(self._explore(obs))
+                next_obs, reward, terminated, truncated, _ = self.env.step(action)
+                chunks = self.chunks.add([0], [episode], [step], [obs], [action], [reward],
+                                         [next_obs], [terminated], [truncated])
+                if len(chunks):
+                    self.learner.online_replay.add(chunks.observation, chunks.action,
+                                                   chunks.reward, chunks.next_observation,
+                                                   chunks.terminal)
+                obs, step = next_obs, step + 1
+                if terminated or truncated:
+                    obs, _ = self.env.reset()
+                    self.actions.clear()
+                    episode, step = episode + 1, 0
+                self.env_steps += 1
+                bar.update(1)
+                if self.env_steps >= warm_up and len(self.learner.online_replay):
+                    metrics = self.learner.update()
+                if self.env_steps % cfg.eval_every == 0 or self.env_steps == cfg.env_steps:
+                    self._record(self._evaluate(), time.time() - start, metrics)
+                    bar.set_postfix_str(self._score(self.history[-1]['evaluation']))
+                if self.env_steps % cfg.checkpoint_every == 0:
+                    self.wall_offset = time.time() - start
+                    self.save_checkpoint()
         bar.close()
         self.wall_offset = time.time() - start
+        if stop:
+            self.save_checkpoint()
+            raise RunStopped(stop.signum, self.env_steps, cfg.env_steps, self.run_dir)
 
     def _record(self, evaluation, wall_s, metrics):
         row = {'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
@@ -318,7 +328,11 @@ def main(argv=None) -> int:
         return 2
     run_dir = Path(config.run_dir or
                    f'runs/reference/{config.task}-{config.method}-s{config.seed}')
-    summary = run(config, run_dir, resume=not args.fresh, progress=not args.no_progress)
+    try:
+        summary = run(config, run_dir, resume=not args.fresh, progress=not args.no_progress)
+    except RunStopped as stopped:
+        print(f'csil-ros reference: {stopped}', file=sys.stderr)
+        return stopped.exit_code
     print(f'BC: {summary["bc"]}\nfinal ({summary["method"]}): {summary["final"]}\n'
           f'run folder: {run_dir}')
     return 0

@@ -1,0 +1,78 @@
+"""
+SIGTERM/SIGINT stop long training loops at a step with a checkpoint, and the rerun resumes.
+
+The signal is sent by the process to itself from inside a learner update, so the step it
+arrives in is exact (a timer would race the loop's start-up, before the handlers exist).
+"""
+
+import json
+import os
+import signal
+
+from csil_ros.core.learning import Learner
+from csil_ros.core.stop_request import RunStopped, StopRequest
+from csil_ros.reference import loop
+import pytest
+from sim_bridge import expert_training
+from test_reference_loop import _config, TINY
+
+
+def signal_at_update(monkeypatch, number: int, signum=signal.SIGTERM):
+    """Make the learner send signum to this process during its update `number` (1-based)."""
+    update, count = Learner.update, []
+
+    def counted(self, *args, **kwargs):
+        count.append(1)
+        if len(count) == number:
+            os.kill(os.getpid(), signum)
+        return update(self, *args, **kwargs)
+    monkeypatch.setattr(Learner, 'update', counted)
+
+
+def test_first_signal_sets_the_flag_and_the_second_acts_as_before():
+    before = signal.getsignal(signal.SIGINT)
+    with StopRequest() as stop:
+        assert not stop
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop and stop.signum == signal.SIGINT
+        assert signal.getsignal(signal.SIGINT) is before  # a second ^C interrupts
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert RunStopped(signal.SIGTERM, 5, 10, 'x').exit_code == 143
+
+
+def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):
+    run_dir, config = tmp_path / 'run', _config(tmp_path)
+    args = ['--config', config, '--run-dir', str(run_dir)] + TINY  # budget 300, eval every 150
+    signal_at_update(monkeypatch, 71)  # updates start at step 100: update 71 is in step 170
+    assert loop.main(args) == 143
+    assert 'stopped by SIGTERM at step 170 of 300' in capsys.readouterr().err
+    assert not (run_dir / 'metrics.json').exists()  # not a finished run
+    progress = json.loads((run_dir / 'progress.json').read_text())
+    assert [row['env_steps'] for row in progress['evaluations']] == [150]
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    monkeypatch.undo()
+    assert loop.main(args) == 0
+    assert 'resumed' in capsys.readouterr().out
+    metrics = json.loads((run_dir / 'metrics.json').read_text())
+    assert metrics['env_steps'] == 300 and metrics['updates'] == 201  # no step lost or redone
+    assert [row['env_steps'] for row in metrics['evaluations']] == [150, 300]
+
+
+def test_expert_training_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):
+    warmup = expert_training.sac_config(0, 1).replay.min_online_transitions
+    args = ['--task', 'hopper', '--env-steps', str(warmup + 40), '--eval-every', '100000',
+            '--eval-episodes', '2', '--checkpoint-every', '100000', '--threads', '1',
+            '--out-dir', str(tmp_path / 'out'), '--work-dir', str(tmp_path / 'work'),
+            '--no-progress']
+    signal_at_update(monkeypatch, 21)  # update 1 is in step warmup, 21 in warmup + 20
+    assert expert_training.main(args) == 143
+    assert f'stopped by SIGTERM at step {warmup + 20}' in capsys.readouterr().err
+    assert not (tmp_path / 'out').exists()
+    monkeypatch.undo()
+    assert expert_training.main(args) == 0
+    out = capsys.readouterr().out
+    assert f'resumed hopper at step {warmup + 20}' in out
+    record = json.loads(out.strip().splitlines()[-1])
+    assert record['env_steps'] == warmup + 40 and record['updates'] == 41
