@@ -70,6 +70,10 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
         walls.append(1e5 / 200 * (rows[-1]['wall_s'] - rows[0]['wall_s']))
     assert cell['wall_s_per_100k_env_steps'] == pytest.approx(np.median(walls)) and walls[0] > 0
     assert (tmp_path / 'push_d10.png').stat().st_size > 10_000
+    header, _, row = (tmp_path / 'results.md').read_text().splitlines()
+    assert header.startswith('| task | demos | method | seeds | BC | final median (IQR)')
+    assert row.startswith(f'| push | 10 | csil | 2 | {cell["bc_median"]:.2f} | '
+                          f'{cell["final_median"]:.2f} (')
     assert main(args) == 0
     assert 'running' not in capsys.readouterr().out
 
@@ -94,6 +98,7 @@ def test_no_run_aggregates_unfinished_runs_from_their_progress(tmp_path, capsys)
     assert cell['seeds'] == [0] and cell['unfinished_seeds'] == [0]  # seed 1: no folder
     assert cell['env_steps'] == [0, 200, 400]
     assert cell['final_median'] == metrics['evaluations'][-1]['eval_success_rate']
+    assert '| push | 10 | csil | 1 (1 unfinished) |' in (tmp_path / 'results.md').read_text()
 
 
 def test_runs_are_keyed_by_method_and_actual_policy_kind():

@@ -9,6 +9,7 @@ will; results go to one folder:
 
     <results>/<task>/d<demos>/<label>/s<seed>/   one run folder each
     <results>/aggregate.json                     every cell's curves and summary figures
+    <results>/results.md                         the table of final scores per task and demos
     <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
 
 `--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
@@ -207,6 +208,23 @@ def cell_summary(curves: dict) -> dict:
             'final_q75': float(q75[-1]), 'highest_q25': float(q25.max())}
 
 
+def results_table(cells: list) -> str:
+    """Return the aggregate's cells as a Markdown table of final scores per task and demos."""
+    lines = ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
+             'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
+    for cell in cells:
+        unfinished = cell['unfinished_seeds']
+        seeds = f'{len(cell["seeds"])}' + (f' ({len(unfinished)} unfinished)' if unfinished
+                                           else '')
+        wall = cell['wall_s_per_100k_env_steps']
+        lines.append(
+            f'| {cell["task"]} | {cell["demos"]} | {cell["label"]} | {seeds} | '
+            f'{cell["bc_median"]:.2f} | {cell["final_median"]:.2f} ({cell["final_q25"]:.2f}-'
+            f'{cell["final_q75"]:.2f}) | {cell["env_steps"][-1]} | {cell["highest_q25"]:.2f} | '
+            + (f'{wall / 3600:.2f} h |' if wall is not None else '- |'))
+    return '\n'.join(lines) + '\n'
+
+
 def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
@@ -290,6 +308,7 @@ def main(argv=None) -> int:
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
+    (results / 'results.md').write_text(results_table(aggregate['cells']))
     if args.json:
         print(json.dumps(aggregate))
     return 0
