@@ -30,28 +30,34 @@ def signal_at_update(monkeypatch, number: int, signum=signal.SIGTERM):
 
 
 def test_first_signal_sets_the_flag_and_the_second_acts_as_before():
-    before = signal.getsignal(signal.SIGINT)
-    with StopRequest() as stop:
-        assert not stop
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop and stop.signum == signal.SIGINT
-        assert signal.getsignal(signal.SIGINT) is before  # a second ^C interrupts
-        with pytest.raises(KeyboardInterrupt):
+    # Python's own ^C handler first: earlier tests' rclpy installs one that shuts contexts down.
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    term = signal.getsignal(signal.SIGTERM)
+    try:
+        with StopRequest() as stop:
+            assert not stop
             os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+            assert stop and stop.signum == signal.SIGINT
+            assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+            with pytest.raises(KeyboardInterrupt):  # a second ^C interrupts
+                os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGTERM) is term
+    finally:
+        signal.signal(signal.SIGINT, outer)
     assert RunStopped(signal.SIGTERM, 5, 10, 'x').exit_code == 143
 
 
 def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):
     run_dir, config = tmp_path / 'run', _config(tmp_path)
     args = ['--config', config, '--run-dir', str(run_dir)] + TINY  # budget 300, eval every 150
+    term = signal.getsignal(signal.SIGTERM)
     signal_at_update(monkeypatch, 71)  # updates start at step 100: update 71 is in step 170
     assert loop.main(args) == 143
     assert 'stopped by SIGTERM at step 170 of 300' in capsys.readouterr().err
     assert not (run_dir / 'metrics.json').exists()  # not a finished run
     progress = json.loads((run_dir / 'progress.json').read_text())
     assert [row['env_steps'] for row in progress['evaluations']] == [150]
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is term  # restored
     monkeypatch.undo()
     assert loop.main(args) == 0
     assert 'resumed' in capsys.readouterr().out

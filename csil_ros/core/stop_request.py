@@ -52,7 +52,11 @@ class StopRequest:
         # Python delivers signals to the main thread only; elsewhere (a node's worker thread,
         # a test runner's thread) the flag simply never sets.
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
+            for signum in STOP_SIGNALS:
+                # None: a handler installed outside Python (rclpy's C handler), which could not
+                # be put back; such a signal is left alone.
+                if signal.getsignal(signum) is not None:
+                    self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def __exit__(self, *exc):
