@@ -30,7 +30,8 @@ def signal_at_update(monkeypatch, number: int, signum=signal.SIGTERM):
 
 
 def test_first_signal_sets_the_flag_and_the_second_acts_as_before():
-    # Python's own ^C handler first: earlier tests' rclpy installs one that shuts contexts down.
+    # Python's own ^C handler first: earlier in-process tests (the learner node's main) leave
+    # theirs installed.
     outer = signal.signal(signal.SIGINT, signal.default_int_handler)
     term = signal.getsignal(signal.SIGTERM)
     try:

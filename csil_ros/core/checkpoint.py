@@ -18,6 +18,13 @@ ZIP_MAGIC = b'PK\x03\x04'
 UNPICKLER_ERROR = 'WeightsUnpickler error:'  # torch's reason follows this in its message
 
 
+def replace_file(path: Path, data: bytes) -> None:
+    """Write data next to path, then rename it over path: a reader never sees half a file."""
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def save_checkpoint(path, state: dict) -> Path:
     """Write state to path atomically and return the path."""
     path = Path(path)

@@ -21,7 +21,7 @@ class RunStopped(Exception):
         super().__init__(f'stopped by {signal.Signals(signum).name} at step {env_steps} of '
                          f'{budget}; checkpoint written to {checkpoint_dir}: the same command '
                          'resumes from here')
-        self.signum, self.env_steps = signum, env_steps
+        self.signum = signum
 
     @property
     def exit_code(self) -> int:

@@ -23,14 +23,13 @@ Nothing here imports ROS: the node passes `publish(data)` and `notify()` callabl
 
 from collections import deque
 from dataclasses import dataclass
-import os
 from pathlib import Path
 import threading
 import time
 import traceback
 
 from csil_ros.core import losses
-from csil_ros.core.checkpoint import save_checkpoint
+from csil_ros.core.checkpoint import replace_file, save_checkpoint
 from csil_ros.core.chunks import chunk_action_dim, chunk_demonstrations, ChunkAssembler
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.serialization import policy_info
@@ -55,12 +54,6 @@ class WorkerSettings:
 
 class Stopped(Exception):
     """Raised inside a pretraining phase when the node asks the worker to stop."""
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + '.tmp')
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def published_version(paths: dict, checkpoint: dict = None) -> int:
@@ -284,7 +277,7 @@ class LearnerWorker(threading.Thread):
         data = self.learner.export_policy(self.weights_version)
         # On disk before it goes out: a learner killed at any moment restarts above every
         # version a policy node may hold (published_version), never at one it would refuse.
-        _atomic_write(self.settings.paths['policy'], data)
+        replace_file(self.settings.paths['policy'], data)
         self.publish(data)
         self._published = (time.monotonic(), self.learner.counters['updates'])
         self.writer.add_scalar('learner/weights_version', self.weights_version,

@@ -2,9 +2,9 @@
 
 import csv
 import json
-import os
 from pathlib import Path
 
+from csil_ros.core.checkpoint import replace_file
 import matplotlib
 
 matplotlib.use('Agg')  # files only: no display on robots' learning machines or in CI
@@ -59,10 +59,8 @@ def write_progress(run_dir: Path, bc_level: dict, history: list, env_steps_budge
     Long runs (hours per locomotion seed here) can be looked at, and aggregated by `csil-ros
     bench sample-efficiency --no-run`, before metrics.json exists.
     """
-    tmp = run_dir / 'progress.json.tmp'
-    tmp.write_text(json.dumps({'env_steps_budget': env_steps_budget, 'bc': bc_level,
-                               'evaluations': history}))
-    os.replace(tmp, run_dir / 'progress.json')
+    replace_file(run_dir / 'progress.json', json.dumps(
+        {'env_steps_budget': env_steps_budget, 'bc': bc_level, 'evaluations': history}).encode())
 
 
 def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
