@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from csil_ros import cli
+from csil_ros.bench import cli as bench_cli
 from csil_ros.programs import PROGRAMS
 import pytest
 
@@ -106,3 +107,12 @@ def test_installed_console_script_lists_every_subcommand():
     assert result.returncode == 0, result.stderr
     for name in SUBCOMMANDS:
         assert name in result.stdout
+
+
+@pytest.mark.parametrize('benchmark', ['sample-efficiency', 'expert'])
+def test_bench_help_is_the_benchmarks_own(benchmark, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bench_cli.main([benchmark, '--help'])
+    assert exit_info.value.code == 0
+    usage = capsys.readouterr().out.splitlines()[0]
+    assert usage.startswith(f'usage: csil-ros bench {benchmark}'), usage

@@ -35,9 +35,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='csil-ros bench', description=__doc__.strip())
     parser.add_argument('name', choices=sorted(BENCHMARKS),
                         help='; '.join(f'{k}: {v[1]}' for k, v in BENCHMARKS.items()))
-    args, rest = parser.parse_known_args(argv)
+    # REMAINDER: everything after the name, --help included, is the benchmark's own argument.
+    parser.add_argument('arguments', nargs=argparse.REMAINDER,
+                        help='options of the benchmark (`csil-ros bench NAME --help`)')
+    args = parser.parse_args(argv)
     module = importlib.import_module(BENCHMARKS[args.name][0])
-    return module.main(rest)
+    return module.main(args.arguments)
 
 
 if __name__ == '__main__':
