@@ -3,7 +3,8 @@
 from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready_learner,
                            small_config)
 from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from csil_ros.core.config import LearnerConfig, METHODS
+from csil_ros.core.config import (learner_config_from_dict, LearnerConfig, METHODS,
+                                  MLP_REWARD_GRAD_CLIP)
 from csil_ros.core.learning import Learner, metrics_to_floats
 from csil_ros.core.replay import DemonstrationReplay
 import numpy as np
@@ -93,6 +94,14 @@ def test_reward_grad_clip_bounds_each_refinement_step():
     used = torch.cat([p.grad.flatten() for p in learner.nets.reward_model.parameters()])
     assert 0.0 < used.norm().item() <= 1e-3 * (1.0 + 1e-5)
     assert 'reward_grad_norm' not in ready_learner('csil').update()  # default 0: the reference
+
+
+def test_mlp_ablation_clips_its_reward_gradient_unless_told_otherwise():
+    # The reference's unclipped refinement makes the MLP reward model diverge (config.py).
+    assert LearnerConfig(method='csil_mlp').finetune.reward_grad_clip == MLP_REWARD_GRAD_CLIP
+    assert LearnerConfig(method='csil').finetune.reward_grad_clip == 0.0
+    chosen = learner_config_from_dict({'method': 'csil_mlp', 'finetune': {'reward_grad_clip': 2}})
+    assert chosen.finetune.reward_grad_clip == 2
 
 
 @pytest.mark.parametrize('per_head', [False, True])
