@@ -150,3 +150,23 @@ def test_kinds_are_resumed_apart_and_a_wrong_kind_is_refused(tmp_path, capsys):
     _finished_run(tmp_path / 'push' / 'd10' / 'csil-flow_mlp' / 's0', 'hetstat', (0.1, 0.1))
     with pytest.raises(ValueError, match="policy kind 'hetstat', not 'flow_mlp'"):
         main(args + ['--policy-kinds', 'flow_mlp'])
+
+
+def test_a_diverging_run_is_recorded_and_the_grid_goes_on(tmp_path, capsys):
+    """A reward learning rate of 1000 makes the refined reward model blow up within updates."""
+    args = ['--transport', 'reference', '--methods', 'csil_mlp', 'csil_no_refine', '--seeds',
+            '0', '--env-steps', '400', '--results', str(tmp_path), '--json',
+            '--set', 'learner.finetune.reward_learning_rate=1000'] + TINY
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    aggregate = json.loads(out.strip().splitlines()[-1])
+    assert [cell['label'] for cell in aggregate['cells']] == ['csil_no_refine']  # no refinement
+    (diverged,) = aggregate['diverged']
+    assert (diverged['label'], diverged['seed']) == ('csil_mlp', 0)
+    assert 'non-finite loss' in diverged['error'] and 'diverged' in out
+    assert (tmp_path / 'push' / 'd10' / 'csil_mlp' / 's0' / 'diverged.json').is_file()
+    assert 'Runs that diverged' in (tmp_path / 'results.md').read_text()
+    assert main(args) == 0  # not rerun, still reported
+    out = capsys.readouterr().out
+    assert 'running' not in out
+    assert json.loads(out.strip().splitlines()[-1])['diverged'] == [diverged]

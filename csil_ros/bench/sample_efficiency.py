@@ -16,6 +16,11 @@ will; results go to one folder:
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
 runs can be looked at while they go; such cells list `unfinished_seeds`.
 
+A reference-loop run whose learner diverges (a non-finite loss) does not stop the grid: its
+folder gets a diverged.json with the error, the grid goes on, and the run is listed under
+`diverged` in the aggregate and below the table in results.md; it is not rerun (the learner is
+deterministic under its seed) until that file is removed.
+
 The label is the method, with `-<kind>` appended when the run's policy kind is not the method's
 own (hetstat; mlp for csil_mlp): `--policy-kinds hetstat flow` runs csil/ and csil-flow/. The
 kind comes from `--policy-kinds`, else from the experiment file and `--set
@@ -51,6 +56,7 @@ from sim_bridge.tasks import EXPERT_DIR
 import yaml
 
 METHODS = ('csil', 'sqil', 'csil_mlp', 'csil_no_refine')
+DIVERGED = 'diverged.json'  # a run folder's marker: its learner diverged (record_divergence)
 
 
 def normaliser(task: str):
@@ -208,8 +214,8 @@ def cell_summary(curves: dict) -> dict:
             'final_q75': float(q75[-1]), 'highest_q25': float(q25.max())}
 
 
-def results_table(cells: list) -> str:
-    """Return the aggregate's cells as a Markdown table of final scores per task and demos."""
+def results_table(cells: list, diverged: list = ()) -> str:
+    """Return the cells as a Markdown table of final scores, then the runs that diverged."""
     lines = ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
              'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
     for cell in cells:
@@ -222,14 +228,32 @@ def results_table(cells: list) -> str:
             f'{cell["bc_median"]:.2f} | {cell["final_median"]:.2f} ({cell["final_q25"]:.2f}-'
             f'{cell["final_q75"]:.2f}) | {cell["env_steps"][-1]} | {cell["highest_q25"]:.2f} | '
             + (f'{wall / 3600:.2f} h |' if wall is not None else '- |'))
+    if diverged:
+        lines += ['', 'Runs that diverged (not in the table):', '']
+        lines += [f'- {run["task"]} d{run["demos"]} {run["label"]} seed {run["seed"]}: '
+                  f'{run["error"]}' for run in diverged]
     return '\n'.join(lines) + '\n'
+
+
+def record_divergence(run_dir: Path, where: dict, error: FloatingPointError) -> dict:
+    """
+    Mark a run whose learner diverged (non-finite loss) so the grid goes on without it.
+
+    The learner is deterministic under its seed, so rerunning would diverge again: the marker
+    keeps the run out of later invocations until it is removed, and it is reported, not hidden.
+    """
+    record = {'error': str(error)}
+    (run_dir / DIVERGED).write_text(json.dumps(record))
+    print(f'{where["task"]} d{where["demos"]} {where["label"]} seed {where["seed"]} diverged: '
+          f'{error}; recorded in {run_dir / DIVERGED} (remove it to rerun)', flush=True)
+    return {**where, **record}
 
 
 def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
     runner = run_ros if args.transport == 'ros' else run_reference
-    aggregate = {'transport': args.transport, 'cells': []}
+    aggregate = {'transport': args.transport, 'cells': [], 'diverged': []}
     for task in args.tasks:
         score = normaliser(task)
         learner = experiment_sections(task, args.overrides)['learner']
@@ -241,6 +265,11 @@ def run_grid(args) -> dict:
                 overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
                     run_dir = results / task / f'd{demos}' / label / f's{seed}'
+                    where = {'task': task, 'demos': demos, 'label': label, 'seed': seed}
+                    if (run_dir / DIVERGED).is_file():
+                        aggregate['diverged'].append(
+                            {**where, **json.loads((run_dir / DIVERGED).read_text())})
+                        continue
                     if finished(run_dir, kind):
                         rows = load_rows(run_dir)
                     elif args.no_run:
@@ -250,8 +279,13 @@ def run_grid(args) -> dict:
                         unfinished.append(seed)
                     else:
                         print(f'running {task} d{demos} {label} seed {seed} ...', flush=True)
-                        rows = runner(task, method, demos, seed, args.env_steps, run_dir,
-                                      overrides)
+                        try:
+                            rows = runner(task, method, demos, seed, args.env_steps, run_dir,
+                                          overrides)
+                        except FloatingPointError as error:
+                            aggregate['diverged'].append(record_divergence(run_dir, where,
+                                                                           error))
+                            continue
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
                     walls.append(wall_per_100k_env_steps(rows))
                 if not curves:
@@ -308,7 +342,8 @@ def main(argv=None) -> int:
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
-    (results / 'results.md').write_text(results_table(aggregate['cells']))
+    (results / 'results.md').write_text(results_table(aggregate['cells'],
+                                                      aggregate['diverged']))
     if args.json:
         print(json.dumps(aggregate))
     return 0
