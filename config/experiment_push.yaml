@@ -247,9 +247,8 @@ learner:
       # through the action. Default: false. Read-only.
       reward_in_q: false
       # deviation from the reference (0 = reference: none): the largest gradient norm of a reward
-      # model refinement step, for non-stationary reward models (mlp, flow_mlp); method csil_mlp
-      # turns 0 into 10, without which it diverges. Range 0.0 .. 1000000000.0. Default: 0.0.
-      # Read-only.
+      # model refinement step, for non-stationary reward models; policy kinds mlp and flow_mlp turn
+      # 0 into 10, without which they diverge. Range 0.0 .. 1000000000.0. Default: 0.0. Read-only.
       reward_grad_clip: 0.0
       # initial entropy temperature of SQIL and SAC, unitless. Range 1e-09 .. 1000.0. Default: 0.1.
       # Read-only.

@@ -96,9 +96,11 @@ def test_reward_grad_clip_bounds_each_refinement_step():
     assert 'reward_grad_norm' not in ready_learner('csil').update()  # default 0: the reference
 
 
-def test_mlp_ablation_clips_its_reward_gradient_unless_told_otherwise():
-    # The reference's unclipped refinement makes the MLP reward model diverge (config.py).
+def test_mlp_latent_kinds_clip_their_reward_gradient_unless_told_otherwise():
+    # The reference's unclipped refinement makes MLP reward models diverge (config.py).
     assert LearnerConfig(method='csil_mlp').finetune.reward_grad_clip == MLP_REWARD_GRAD_CLIP
+    flow_mlp = learner_config_from_dict({'policy': {'kind': 'flow_mlp'}})
+    assert flow_mlp.finetune.reward_grad_clip == MLP_REWARD_GRAD_CLIP
     assert LearnerConfig(method='csil').finetune.reward_grad_clip == 0.0
     chosen = learner_config_from_dict({'method': 'csil_mlp', 'finetune': {'reward_grad_clip': 2}})
     assert chosen.finetune.reward_grad_clip == 2

@@ -120,11 +120,13 @@ class CriticPretrainConfig:
     learning_rate: float = 1e-4
 
 
-# The MLP ablation's reward-model gradient clip. With the reference's unclipped plain-SGD
-# refinement its reward model diverges within 3-5 updates: on push with 10 demonstrations the
-# demonstrations' log q went from -3 to -3e6 in three updates and NaN at the fifth (BC drives the
-# MLP's std to its floor, ~0.01, so one SGD step of lr 1e-3 overshoots); README "Expressive
-# policy classes" measured 10 as enough there.
+# The reward-model gradient clip of the MLP-latent policy kinds (the csil_mlp ablation's mlp,
+# and flow_mlp), set when finetune.reward_grad_clip is left at 0. With the reference's unclipped
+# plain-SGD refinement their reward models diverge within 3-5 updates: on push with 10
+# demonstrations the demonstrations' log q went from -3 to -3e6 in three updates and NaN at the
+# fifth (BC drives the MLP's std to its floor, ~0.01, so one SGD step of lr 1e-3 overshoots);
+# README "Expressive policy classes" measured 10 as enough there.
+CLIPPED_REWARD_KINDS = ('mlp', 'flow_mlp')
 MLP_REWARD_GRAD_CLIP = 10.0
 
 
@@ -148,7 +150,7 @@ class FinetuneConfig:
     # Deviation option (0 = reference: none): the largest global gradient norm of the reward
     # model in a refinement step. Non-stationary reward models (mlp, flow_mlp) refined after a
     # 30-step BC reached NaN within a dozen updates in 6 of 12 runs; with 10, none in 250.
-    # Method csil_mlp sets it to MLP_REWARD_GRAD_CLIP when left at 0 (see LearnerConfig).
+    # Policy kinds mlp and flow_mlp set it to MLP_REWARD_GRAD_CLIP when left at 0.
     reward_grad_clip: float = 0.0
     # SQIL / SAC temperature, tuned to a target entropy of -d (SAC's default); CSIL uses beta.
     entropy_init: float = 0.1
@@ -189,10 +191,10 @@ class LearnerConfig:
             raise ValueError(f'method must be one of {METHODS}, got {self.method!r}')
         if self.method == 'csil_mlp':
             self.policy.kind = 'mlp'
-            if self.finetune.reward_grad_clip == 0:
-                self.finetune.reward_grad_clip = MLP_REWARD_GRAD_CLIP
         if self.method == 'csil_no_refine':
             self.finetune.refine_reward = False
+        if self.policy.kind in CLIPPED_REWARD_KINDS and self.finetune.reward_grad_clip == 0:
+            self.finetune.reward_grad_clip = MLP_REWARD_GRAD_CLIP
 
 
 def method_uses_coherent_reward(method: str) -> bool:

@@ -92,8 +92,8 @@ FIELD_DOCS = {
                              'through the action', None),
     'finetune.reward_grad_clip': ('deviation from the reference (0 = reference: none): the '
                                   'largest gradient norm of a reward model refinement step, '
-                                  'for non-stationary reward models (mlp, flow_mlp); method '
-                                  'csil_mlp turns 0 into 10, without which it diverges',
+                                  'for non-stationary reward models; policy kinds mlp and '
+                                  'flow_mlp turn 0 into 10, without which they diverge',
                                   (0.0, 1e9)),
     'finetune.entropy_init': ('initial entropy temperature of SQIL and SAC, unitless',
                               (1e-9, 1e3)),
