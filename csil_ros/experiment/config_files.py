@@ -47,8 +47,8 @@ def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
 
-    Hopper's and HalfCheetah's bags are bundled; for the others, `csil-ros train-expert --task
-    <task>`, then `csil-ros record-demos --task <task> -o sim_bridge/bags/<task>_demos_mcap`;
+    Hopper's, HalfCheetah's and Walker2d's bags are bundled; for Ant, `csil-ros train-expert
+    --task ant`, then `csil-ros record-demos --task ant -o sim_bridge/bags/ant_demos_mcap`;
     until then the replay node exits at start saying so.
     """
     return (f'CSIL finetuning on {title} from 10 demonstrations of a SAC expert.', {
