@@ -2,7 +2,7 @@
 
 from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready_learner,
                            small_config)
-from csil_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from csil_ros.core.checkpoint import load_checkpoint, replace_file, save_checkpoint
 from csil_ros.core.config import (learner_config_from_dict, LearnerConfig, METHODS,
                                   MLP_REWARD_GRAD_CLIP)
 from csil_ros.core.learning import Learner, metrics_to_floats
@@ -48,6 +48,15 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
         save_checkpoint(path, {'a': torch.zeros(3)})
     assert torch.equal(load_checkpoint(path)['a'], torch.ones(3))
     assert [p.name for p in tmp_path.iterdir()] == ['ckpt.pt'], 'no temporary file left behind'
+
+
+def test_replace_file_overwrites_whole_and_leaves_no_temporary(tmp_path):
+    # The policy file and progress.json go through the same atomic path as checkpoints.
+    path = tmp_path / 'progress.json'
+    replace_file(path, b'first, longer content')
+    replace_file(path, b'second')
+    assert path.read_bytes() == b'second' and oct(path.stat().st_mode & 0o777) == '0o644'
+    assert [p.name for p in tmp_path.iterdir()] == ['progress.json']
 
 
 def test_checkpoint_refuses_pickled_objects(tmp_path):

@@ -18,21 +18,18 @@ ZIP_MAGIC = b'PK\x03\x04'
 UNPICKLER_ERROR = 'WeightsUnpickler error:'  # torch's reason follows this in its message
 
 
-def replace_file(path: Path, data: bytes) -> None:
-    """Write data next to path, then rename it over path: a reader never sees half a file."""
-    tmp = path.with_name(path.name + '.tmp')
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+def _replace_atomically(path, write) -> Path:
+    """
+    Call write(handle) on a fresh file beside path, sync it, then rename it over path.
 
-
-def save_checkpoint(path, state: dict) -> Path:
-    """Write state to path atomically and return the path."""
+    A reader (or a restart after a crash) sees the old file or the whole new one, never half.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
     try:
         with os.fdopen(fd, 'wb') as handle:
-            torch.save(state, handle)
+            write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide run folders from their other users
@@ -47,6 +44,16 @@ def save_checkpoint(path, state: dict) -> Path:
     finally:
         os.close(dir_fd)
     return path
+
+
+def replace_file(path, data: bytes) -> Path:
+    """Write bytes to path atomically (a policy file, progress.json) and return the path."""
+    return _replace_atomically(path, lambda handle: handle.write(data))
+
+
+def save_checkpoint(path, state: dict) -> Path:
+    """Write state to path atomically and return the path."""
+    return _replace_atomically(path, lambda handle: torch.save(state, handle))
 
 
 def load_checkpoint(path) -> dict:
