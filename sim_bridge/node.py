@@ -29,13 +29,12 @@ import argparse
 import sys
 import time
 
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from sim_bridge.messages import (COMMAND, command_values, diagnostics_message, DIAGNOSTICS_TOPIC,
@@ -260,14 +259,7 @@ def main(argv=None):
         rclpy.try_shutdown()
         return 0
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # rclpy can take a message after the shutdown signal and fail converting it (seen under
-        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
-        if rclpy.ok():
-            raise
+        spin_until_shutdown(lambda: rclpy.spin(node))
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -1,6 +1,8 @@
 """
 A node whose constructor raises is destroyed before the error goes on; SIGUSR1 dumps stacks.
 
+A take that fails while the shutdown is on its way is a clean stop; one that is not, raises.
+
 csil_ros/nodes/startup.py: a refused start must not leave its half-made node to the garbage
 collector after rclpy's shutdown (test_security.py starts two refused learners).
 """
@@ -10,9 +12,10 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
+import threading
 import time
 
-from csil_ros.nodes.startup import construct
+from csil_ros.nodes.startup import construct, spin_until_shutdown
 import pytest
 import rclpy
 from rclpy.node import Node
@@ -61,6 +64,31 @@ def test_a_node_that_constructs_is_returned_alive(context):
     node = construct(Node, node_name='fine', context=context)
     assert node.get_name() == 'fine'
     node.destroy_node()
+
+
+def failing_take():
+    """Raise what rclpy raised in CI when a message take lost the race with the shutdown."""
+    raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+
+def test_a_failed_take_that_the_shutdown_follows_is_a_clean_stop(context):
+    threading.Timer(0.2, context.shutdown).start()  # the signal handler's thread, late
+    spin_until_shutdown(failing_take, context=context, grace_s=10.0)
+    assert not context.ok()
+
+
+def test_a_failed_take_while_running_on_is_raised(context):
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match='Unable to convert'):
+        spin_until_shutdown(failing_take, context=context, grace_s=0.3)
+    assert context.ok() and time.monotonic() - started >= 0.3
+
+
+def test_a_signal_during_the_spin_ends_it_quietly(context):
+    def interrupted():
+        raise KeyboardInterrupt
+
+    spin_until_shutdown(interrupted, context=context)
 
 
 def test_sigusr1_prints_every_thread_stack_and_the_node_runs_on(tmp_path):

@@ -65,12 +65,12 @@ from csil_ros.nodes.policy_diagnostics import PolicyDiagnostics
 from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
 from csil_ros.nodes.policy_weights import WeightsReceiver
 from csil_ros.nodes.safety import CommandGuard
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from sim_bridge.messages import command_message, QOS, stamp_ns
@@ -400,14 +400,7 @@ def main(argv=None):
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # rclpy can take a message after the shutdown signal and fail converting it (seen under
-        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
-        if rclpy.ok():
-            raise
+        spin_until_shutdown(executor.spin)
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -32,13 +32,12 @@ from csil_ros.importer.reader import BagError
 from csil_ros.nodes import messages
 from csil_ros.nodes.parameters import declare, descriptor, help_text
 from csil_ros.nodes.paths import config_file, data_path, package_roots
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
+from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
 from csil_ros.store import StoreCorruption, StoreError, TransitionStore, valid_ids
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
@@ -357,7 +356,8 @@ def main(argv=None):
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-    try:
+
+    def spin():
         try:
             rclpy.spin(node)
         finally:
@@ -365,13 +365,8 @@ def main(argv=None):
             # instruction, and a second signal would: neither may cut the store's close short.
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # rclpy can take a message after the shutdown signal and fail converting it (seen under
-        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
-        if rclpy.ok():
-            raise
+
+    spin_until_shutdown(spin)
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
