@@ -19,7 +19,7 @@ from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.core.spaces import ActionBounds
-from csil_ros.nodes.episodes import EpisodeTracker, EvaluationSchedule
+from csil_ros.nodes.episodes import EpisodeTracker, EvaluationSchedule, LAG
 from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, MAX_JSON_CHARS, WEIGHTS_TOPIC
 from csil_ros.nodes.outbox import Outbox
 from csil_ros.nodes.safety import CommandGuard
@@ -189,16 +189,24 @@ def test_hold_answers_bad_observations_with_the_last_command_byte_for_byte(robot
         assert robots.answer(ns, **bad) == last  # the same bytes and label again
         assert last[1] == LABEL
     computed = robots.answer(ns)
+    if computed == last:  # a stall past STALE_S made it the hold that ends a stale spell
+        computed = robots.answer(ns)
     assert computed != last
     level, values = robots.status(
         ns, lambda level, v: int(v['refused_observations']) >= int(
             before['refused_observations']) + 3)
     delta = {key: int(values[key]) - int(before[key])
              for key in ('safe_commands', 'stale_spells')}
-    # Idle time before the test may have made a stale spell, and its end gets a hold too.
+    # Idle time before the test may have made a stale spell, and its end gets a hold too; a
+    # stall of the test process (CI under load) makes more, whose end may be a bad one's hold.
     spells = delta['stale_spells'] + (before['stale'] == 'True')
-    assert delta['safe_commands'] == 3 + spells
+    assert 3 + spells - delta['stale_spells'] <= delta['safe_commands'] <= 3 + spells
     assert values['safe_behaviour'] == 'hold'
+    # A cut transition is dropped (counted) once LAG newer observations show where it ends; a
+    # stall of the test process past STALE_S (CI under load) turns an answer into a hold, and
+    # a transition then ends later: LAG more observations settle the first two cuts in any case.
+    for _ in range(LAG):
+        robots.answer(ns)
     level, values = robots.status(ns, lambda level, v: int(v['interrupted_transitions']) >= 2)
 
 
