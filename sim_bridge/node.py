@@ -7,7 +7,9 @@ Modes:
 
 * ``realtime``: a timer steps the task at the control rate with a zero-order hold of the last
   command, as a robot does. A tick without a new command since the previous tick counts as a
-  late or missing command (from the first command on: before it nobody is driving).
+  late or missing command (from the first command on: before it nobody is driving). A tick
+  that comes a period or more late (a host too loaded to keep the rate; rcl timers skip the
+  calls they missed) counts the periods it skipped, so the rate shortfall is reported.
 * ``lockstep``: each received command advances exactly one control step, and the new
   observation is published right after, so experiments run as fast as the learner. Header
   stamps follow simulated time (node start + steps * control period).
@@ -98,6 +100,7 @@ class SimBridgeNode(Node):
         self.create_service(Trigger, 'reset', self._on_reset)
 
         self.missed = 0  # realtime ticks without a new command, once commands have arrived
+        self.skipped_periods = 0  # realtime control periods without a tick (a loaded host)
         self.episodes_completed = 0
         self._held = self._pending = None  # realtime: applied and newest received command
         self._commanded = False  # realtime: a command has arrived at some point
@@ -106,9 +109,11 @@ class SimBridgeNode(Node):
         self._last = []  # the latest observation's (topic, message), for republishing
         self._tick = 0  # lockstep: control periods of simulated time since the start
         self._t0 = self.get_clock().now().nanoseconds
-        self._report_at = (time.monotonic(), 0, 0, 0)  # time, steps, refused, missed
+        self._report_at = (time.monotonic(), 0, 0, 0, 0)  # time, steps, refused, missed, skipped
 
         rate = value('control_rate_hz') or env.control_rate_hz
+        self.tick_period_s = 1.0 / rate
+        self._last_tick = None  # realtime: monotonic time of the previous tick
         if self.mode == 'realtime':
             self.create_timer(1.0 / rate, self._on_tick)
         else:
@@ -188,6 +193,10 @@ class SimBridgeNode(Node):
         self._step(physical)
 
     def _on_tick(self):
+        now = time.monotonic()
+        if self._last_tick is not None:
+            self.skipped_periods += max(0, round((now - self._last_tick) / self.tick_period_s) - 1)
+        self._last_tick = now
         if self._ended:
             self._next_episode()
             return
@@ -213,17 +222,20 @@ class SimBridgeNode(Node):
 
     def _report(self):
         now, counts = time.monotonic(), self.runner.counts
-        then, steps, refused, missed = self._report_at
-        self._report_at = (now, self.runner.total_steps, counts.refused, self.missed)
+        then, steps, refused, missed, skipped = self._report_at
+        self._report_at = (now, self.runner.total_steps, counts.refused, self.missed,
+                           self.skipped_periods)
         rate = (self.runner.total_steps - steps) / max(now - then, 1e-9)
         trouble = [f'{n} {what} in the last {now - then:.1f} s' for n, what in (
             (counts.refused - refused, 'refused commands'),
-            (self.missed - missed, 'late or missing commands')) if n]
+            (self.missed - missed, 'late or missing commands'),
+            (self.skipped_periods - skipped, 'skipped control periods (host too slow)')) if n]
         values = {
             'task': self.runner.task, 'mode': self.mode, 'steps_per_s': f'{rate:.1f}',
             'steps': self.runner.total_steps, 'episode': self.runner.episode.number,
             'episodes_completed': self.episodes_completed,
-            'late_or_missing_commands': self.missed, 'applied_commands': counts.applied,
+            'late_or_missing_commands': self.missed, 'skipped_periods': self.skipped_periods,
+            'applied_commands': counts.applied,
             'clamped_commands': counts.clamped, 'refused_commands': counts.refused,
             'refused_wrong_length': counts.wrong_length,
             'refused_non_finite': counts.non_finite, 'refused_mislabelled': counts.mislabelled}

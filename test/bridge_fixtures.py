@@ -61,7 +61,8 @@ class Client(RosClient):
                                  lambda msg: self.events.append(json.loads(msg.data)), qos)
         node.create_subscription(
             DiagnosticArray, '/diagnostics', lambda msg: self.diagnostics.append(
-                (time.monotonic(), status_values(msg.status[0]), msg.status[0].level)), qos)
+                (time.monotonic(), status_values(msg.status[0]), msg.status[0].level,
+                 stamp_ns(msg) / 1e9)), qos)  # arrival here; the bridge's stamp
         self.command = node.create_publisher(Float64MultiArray, 'command', qos)
         self.reset_client = node.create_client(Trigger, 'reset')
 
