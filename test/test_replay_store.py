@@ -274,11 +274,14 @@ def test_kill_9_loses_no_acknowledged_record(tmp_path):
         assert ready[:1] == ['ready'], child.stderr.read()
         assert int(ready[1]) >= acknowledged  # the reopened store kept what was acknowledged
         torn += int(ready[2])
-        time.sleep(rng.uniform(0.02, 0.3))
+        # The kill lands at a random moment of appending, not before the first append: under
+        # load (CI) a fixed 20 ms after 'ready' could pass before any acknowledgement.
+        first = child.stdout.readline()
+        time.sleep(rng.uniform(0.0, 0.28))
         child.send_signal(signal.SIGKILL)
         out, _ = child.communicate(timeout=10)
         assert child.returncode == -signal.SIGKILL
-        acks = [int(line) for line in out.split()]
+        acks = [int(line) for line in (first + out).split()]
         assert acks, 'the writer acknowledged nothing before the kill'
         acknowledged = max(acknowledged, acks[-1])
     with open_store(tmp_path) as store:
