@@ -19,6 +19,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 REPO = Path(__file__).resolve().parents[1]
+DRAIN_CALLBACKS = 200  # at most this many queued callbacks are run after a deadline
 
 
 def status_values(status):
@@ -64,6 +65,12 @@ class RosClient:
         deadline = time.monotonic() + (self.spin_timeout if timeout is None else timeout)
         while not predicate():
             if time.monotonic() > deadline:
+                # A stall of this process may have eaten the window: what already arrived
+                # is processed before the answer is no.
+                for _ in range(DRAIN_CALLBACKS):
+                    self.executor.spin_once(timeout_sec=0)
+                    if predicate():
+                        return True
                 return False
             self.executor.spin_once(timeout_sec=0.01)
         return True

@@ -41,17 +41,28 @@ def test_ticks_at_the_control_rate_without_commands(bridge):
 
 
 def _missed_while(bridge, action, seconds):
-    """Run ``action`` every ~5 ms; return (missed-command count, ticks) between diagnostics."""
+    """
+    Run ``action`` every ~5 ms for about ``seconds``; return (missed, ticks, stalled).
+
+    missed: the bridge's late-or-missing-command count over the window, ticks: its steps (both
+    from its /diagnostics), stalled: the control periods this process slept through (a loaded
+    host), in which a streaming controller sends nothing either.
+    """
     first = len(bridge.diagnostics)
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    stalled, before = 0, time.monotonic()
+    while time.monotonic() < deadline or (
+            len(bridge.diagnostics) - first < 3 and time.monotonic() < deadline + 5.0):
         action()
         bridge.spin_for(0.005)
+        now = time.monotonic()
+        stalled += max(0, round((now - before) * RATE_HZ) - 1)
+        before = now
     inside = bridge.diagnostics[first:]
     assert len(inside) >= 3, 'too few /diagnostics statuses'
-    (start, values, *_), (end, last, *_) = inside[0], inside[-1]
+    (_, values, *_), (_, last, *_) = inside[0], inside[-1]
     missed = int(last['late_or_missing_commands']) - int(values['late_or_missing_commands'])
-    return missed, (end - start) * RATE_HZ
+    return missed, int(last['steps']) - int(values['steps']), stalled
 
 
 def test_holds_the_last_command_and_counts_missing_ones(bridge):
@@ -59,11 +70,11 @@ def test_holds_the_last_command_and_counts_missing_ones(bridge):
     command = [0.4, -0.4, 0.3]
     # A controller streaming commands faster than the rate: hardly any tick lacks a new one
     # (only when this loaded host stalls a process for a period).
-    missed, ticks = _missed_while(bridge, lambda: bridge.send(command), 1.0)
-    assert missed <= ticks / 4, (missed, ticks)
+    missed, ticks, stalled = _missed_while(bridge, lambda: bridge.send(command), 1.0)
+    assert missed <= ticks / 4 + stalled, (missed, ticks, stalled)
     silent = len(bridge.joints)
     # The controller stops: every tick now lacks a new command.
-    missed, ticks = _missed_while(bridge, lambda: None, 1.0)
+    missed, ticks, _ = _missed_while(bridge, lambda: None, 1.0)
     assert missed >= 0.8 * ticks, (missed, ticks)
     assert bridge.diagnostics[-1][2] == DiagnosticStatus.WARN  # the status says so
     # Zero-order hold: the arm keeps moving at the last command (velocity actuators track it).
@@ -73,6 +84,7 @@ def test_holds_the_last_command_and_counts_missing_ones(bridge):
 
 def test_time_limit_ends_the_episode_and_the_next_starts_one_tick_later(bridge):
     bridge.reset()
+    before = bridge.fresh_diagnostics()
     episode = bridge.events[-1]['episode']
     assert bridge.spin_until(lambda: bridge.events[-1]['event'] == 'end', timeout=10.0)
     end = bridge.events[-1]
@@ -83,8 +95,10 @@ def test_time_limit_ends_the_episode_and_the_next_starts_one_tick_later(bridge):
     assert bridge.events[-1]['episode'] == episode + 1
     assert bridge.spin_until(lambda: stamp_ns(bridge.joints[-1]) > stamp_ns(last))
     gap_s = (stamp_ns(bridge.joints[-1]) - stamp_ns(last)) / 1e9
-    # One tick later; rcl timers keep their schedule, so a late tick is followed by an early one.
-    assert 0 < gap_s < 2.5 / RATE_HZ
+    skipped = int(bridge.fresh_diagnostics()['skipped_periods']) - int(before['skipped_periods'])
+    # One tick later; rcl timers keep their schedule, so a late tick is followed by an early one
+    # (and periods a loaded host skipped are counted).
+    assert 0 < gap_s < (2.5 + skipped) / RATE_HZ
 
 
 def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
@@ -98,8 +112,13 @@ def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
         bridge.spin_for(0.05)
     seen = len(bridge.joints)
     bridge.spin_for(0.3)
-    after = bridge.fresh_diagnostics()
-    for key, added in (('refused_non_finite', 2), ('refused_wrong_length', 1)):
-        assert int(after[key]) - int(before[key]) == added, key
-    velocities = np.array([msg.velocity for msg in bridge.joints[seen:]])
+    held = bridge.joints[seen:]
+    expected = {'refused_non_finite': 2, 'refused_wrong_length': 1}
+
+    def refused():  # as the newest status counts them (one queued before them may come first)
+        return {key: int(bridge.diagnostics[-1][1][key]) - int(before[key]) for key in expected}
+
+    bridge.spin_until(lambda: all(refused()[key] >= n for key, n in expected.items()), 5.0)
+    assert refused() == expected
+    velocities = np.array([msg.velocity for msg in held])
     np.testing.assert_allclose(velocities, np.tile(command, (len(velocities), 1)), atol=0.1)

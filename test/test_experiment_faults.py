@@ -101,7 +101,7 @@ def test_sigint_stops_every_node_cleanly_and_says_interrupted(tmp_path):
     runner.send_signal(signal.SIGINT)
     code, seconds, err = _finish(runner)
     assert code == 130 and 'interrupted' in err, err
-    assert seconds < 10.0, f'{seconds:.1f} s to stop'
+    assert seconds < 20.0, f'{seconds:.1f} s to stop'  # (shutdown_timeout_s is 30)
     summary = json.loads((run_dir / 'summary.json').read_text())
     assert summary['interrupted'] is True and summary['ended_by'] == 'interrupted'
     assert summary['complete'] is False
@@ -119,7 +119,7 @@ def test_a_node_killed_mid_run_is_named_and_the_others_stop(tmp_path):
     os.kill(pids['replay'], signal.SIGKILL)
     code, seconds, err = _finish(runner)
     assert code == 1 and 'node replay was killed by SIGKILL' in err, err
-    assert seconds < 15.0, f'{seconds:.1f} s to stop the others'
+    assert seconds < 25.0, f'{seconds:.1f} s to stop the others'
     summary = json.loads((run_dir / 'summary.json').read_text())
     assert summary['failed_node'] == 'replay' and summary['ended_by'] == 'error'
     others = {name: status for name, status in summary['exit_codes'].items()

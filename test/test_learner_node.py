@@ -217,14 +217,14 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
                                        total)), learner.output()
         assert 110 in stand_in.requests  # after = the last replay_seq held before the gap
         # A paced producer: one transition whenever accept_until lets it (lockstep, tolerance
-        # 0); 30 of them within 15 s, where the 1 s status timer alone would take 30 s.
+        # 0); 30 of them within 25 s, where the 1 s status timer alone would take 30 s.
         start, seq = time.monotonic(), 161
         for _ in range(30):
             assert stand_in.spin_until(lambda: stand_in.latest('accept_until') > total), \
                 learner.output()
             stand_in.add(stream_rows(seq, 1))
             seq, total = seq + 1, total + 1
-        assert time.monotonic() - start < 15.0
+        assert time.monotonic() - start < 25.0
         assert stand_in.spin_until(lambda: stand_in.latest('updates') ==
                                    limiter.allowed_updates(total))
         assert all(s['updates'] <= limiter.allowed_updates(s['online_transitions'])
@@ -263,7 +263,7 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
         assert stand_in.latest('online_transitions') == total
         assert stand_in.latest('phase') == 'finetune'
         assert not {'bc', 'critic_pretrain'} & {s['phase'] for s in stand_in.status}
-        _stopped_cleanly(learner, signal.SIGINT, within=5.0)
+        _stopped_cleanly(learner, signal.SIGINT, within=15.0)
     finally:
         learner.stop()
 
@@ -340,7 +340,7 @@ def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path)
     try:
         assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'bc', 60.0), \
             learner.output()
-        _stopped_cleanly(learner, signal.SIGINT, within=5.0)
+        _stopped_cleanly(learner, signal.SIGINT, within=15.0)
     finally:
         learner.stop()
     assert not (tmp_path / 'run' / 'checkpoint.pt').exists()

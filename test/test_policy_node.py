@@ -115,8 +115,9 @@ def run():
         ROS_ENV)
     processes['bridge_2'] = NodeProcess(
         'sim_bridge.node', ['-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0'], ROS_ENV)
-    processes['policy_2'] = policy_process(
-        'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', namespace='/robot_2')
+    processes['policy_2'] = policy_process(  # stale only after 5 s: a stall would cut a row
+        'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', LOCKSTEP_STALE,
+        namespace='/robot_2')
     processes['policy_0'] = policy_process(
         'robot_id:=0', f'eval_every_steps:={EVAL_EVERY}', 'eval_episodes:=1',
         'pace_to_learner:=true', 'seed:=1', 'diagnostics_period_s:=0.2', LOCKSTEP_STALE)
@@ -154,7 +155,8 @@ def test_episodes_transitions_evaluation_and_pacing(run):
     columns, _, _, _ = client.robot_rows(0)
     assert len(columns['seq']) == STEPS  # paced: nothing collected yet
     client.publish_status(150)
-    values = client.policy_status(0, lambda v: v['waiting_for_learner'] == 'True', 20.0)
+    values = client.policy_status(0, lambda v: v['waiting_for_learner'] == 'True' and int(
+        v['collected_steps']) >= 150, 20.0)  # (a status from before the new limit also waits)
     assert 150 <= int(values['collected_steps']) <= 151  # 151: the final step of an episode
     client.publish_status(10**9)
     assert client.spin_until(lambda: sum(e['evaluation'] for e in client.episodes['']) >= 2,
@@ -247,6 +249,6 @@ def test_a_timer_driven_node_on_a_realtime_robot(run):
     same = columns['episode'][1:] == columns['episode'][:-1]
     np.testing.assert_array_equal(following[:-1][same], obs[1:][same])
     assert np.all(np.diff(columns['step'])[same] >= 1)  # ticks may skip an observation
-    values = client.policy_status(2)
+    # (a window of a loaded host may fall short of the rate: the next one does not)
+    values = client.policy_status(2, lambda v: float(v['achieved_rate_hz']) > 10.0)
     assert values['trigger'] == 'timer' and int(values['missed_ticks']) > 0
-    assert float(values['achieved_rate_hz']) > 10.0

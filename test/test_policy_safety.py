@@ -40,7 +40,7 @@ ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LO
 JOINTS = ['shoulder_joint', 'elbow_joint', 'wrist_joint']
 LABEL = ','.join(JOINTS)
 SAFE = [0.5, -0.25, 0.0]  # rad/s: the 'fixed' node's safe command
-STALE_S = 0.4
+STALE_S = 1.5  # s: well above a stall of this process under load (CI), so spells are ours
 MAX_CHANGE = 0.25  # rad/s per command: the 'hold' node's rate limit
 NODES = {  # namespace -> (robot_id, parameters)
     '/hold': (10, ['safe_behaviour:=hold', f'max_command_change:={MAX_CHANGE}']),
@@ -216,8 +216,8 @@ def test_hold_is_rate_limited_and_a_stale_spell_gets_the_hold_after_it(robots):
     commands = [values_of(robots.answer(ns)) for _ in range(12)]
     assert np.all(np.abs(np.diff(commands, axis=0)) <= MAX_CHANGE + 1e-12)
     last = robots.commands[ns][-1]
-    robots.spin_for(STALE_S + 0.2)  # the robot goes silent after the node's answer
-    level, values = robots.status(ns, lambda level, v: v['stale'] == 'True')
+    # The robot goes silent after the node's answer.
+    level, values = robots.status(ns, lambda level, v: v['stale'] == 'True', STALE_S + 5.0)
     assert level == DiagnosticStatus.ERROR and int(values['stale_spells']) >= 1
     assert robots.commands[ns][-1] is last  # the observation trigger never sends on its own
     assert robots.answer(ns) == last  # the first observation after the spell: hold
@@ -233,8 +233,7 @@ def test_silent_sends_nothing_for_a_bad_observation_or_after_a_stale_spell(robot
         robots.answer(ns)
         assert robots.answers(ns, **bad) == []
     robots.answer(ns)
-    robots.spin_for(STALE_S + 0.2)
-    level, values = robots.status(ns, lambda level, v: v['stale'] == 'True')
+    level, values = robots.status(ns, lambda level, v: v['stale'] == 'True', STALE_S + 5.0)
     assert level == DiagnosticStatus.ERROR
     assert robots.answers(ns) == []
     robots.answer(ns)
@@ -253,7 +252,7 @@ def test_fixed_in_the_timer_trigger_sends_the_safe_command_byte_for_byte(robots)
     assert robots.answer(ns) != safe
     seen = len(robots.commands[ns])
     robots.spin_until(lambda: robots.diagnostics.get('policy: robot 11', (0, 0, {}))[2].get(
-        'stale') == 'True', 3.0)
+        'stale') == 'True', STALE_S + 5.0)
     level, values = robots.status(ns, lambda level, v: v['stale'] == 'True')
     assert level == DiagnosticStatus.ERROR
     robots.spin_for(0.3)

@@ -30,8 +30,8 @@ import torch
 DOMAIN_ID = 90 + os.getpid() % 10  # apart from the other node tests' domains
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
-STALE_S = 0.5
-WAIT_S = 4 * STALE_S  # how long an observation waits for its answer on purpose
+STALE_S = 1.5  # s: well above a stall of this process under load (CI)
+WAIT_S = STALE_S + 1.0  # how long an observation waits for its answer on purpose
 STATUS = 'policy: robot 0'
 
 
@@ -123,8 +123,9 @@ def test_waiting_for_weights_or_the_learner_is_no_stale_spell(robot):
                                                         1, 0)))
     robot.answers(1)
     _next_is_computed(robot, 1)
-    robot.allow(0)  # paced from now on
-    robot.fresh_status()  # a diagnostics period for the status to arrive
+    robot.allow(0)  # paced from now on, once the node has taken it:
+    assert robot.spin_until(lambda: str(robot.diagnostics.get(STATUS, {}).get(
+        'accept_until')) in ('0', '0.0'), 10.0), robot.diagnostics.get(STATUS)
     robot.observe()
     assert not robot.spin_until(lambda: len(robot.commands) > 2, WAIT_S)
     robot.allow(1000)

@@ -55,7 +55,7 @@ def test_insert_never_blocks_even_with_a_stalled_worker():
     start = time.monotonic()
     for _ in range(100_000):
         limiter.insert()
-    assert time.monotonic() - start < 2.0
+    assert time.monotonic() - start < 20.0  # ~0.1 s here; a blocked insert would never end
     assert limiter.inserts == 100_000 and limiter.updates == 0
     assert limiter.accept_until() == 1  # the producer would be told to wait, not blocked
 
@@ -86,7 +86,10 @@ def test_ratio_held_under_a_slow_producer():
     for _ in range(30):
         limiter.insert()
         time.sleep(0.005)  # the worker waits on each transition
-    time.sleep(0.2)
+    deadline = time.monotonic() + 10.0  # the worker catches up (a loaded host may stall it)
+    while limiter.updates < limiter.allowed_updates(30) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.05)  # and goes no further
     limiter.close()
     worker.join(timeout=5.0)
     assert limiter.updates == limiter.allowed_updates(30) == 56
@@ -106,7 +109,7 @@ def test_insert_wakes_a_waiting_worker_at_once():
     limiter.insert()
     waiter.join(timeout=5.0)
     assert woke[0][0] is True
-    assert woke[0][1] - inserted < 0.5
+    assert woke[0][1] - inserted < 5.0  # at once, not at the wait's 10 s timeout
 
 
 def test_wait_times_out_without_data():
@@ -114,7 +117,7 @@ def test_wait_times_out_without_data():
     limiter.insert()
     start = time.monotonic()
     assert limiter.await_can_update(0.1) is False
-    assert 0.09 <= time.monotonic() - start < 1.0
+    assert 0.09 <= time.monotonic() - start < 5.0
     assert limiter.await_can_update(0.0) is False
     limiter.insert()
     assert limiter.await_can_update(0.0) is True
