@@ -19,17 +19,18 @@ NODES = ['learner', 'policy_0', 'policy_1', 'replay', 'runner', 'sim_bridge_0', 
 
 
 def test_a_short_soak_loses_nothing_and_samples_every_process(tmp_path):
-    # 36 s of wall budget: on a slow 2-core host the seven processes' start and the learner's
-    # pretraining took all of an 18 s budget, and a robot sent nothing.
+    # 60 s of wall budget: on a slow 2-core host the seven processes' start and the learner's
+    # pretraining took all of an 18 s budget, and a robot sent nothing; 36 s is too tight with
+    # a run beside the tests.
     result = subprocess.run(
-        [sys.executable, '-m', 'csil_ros.bench.cli', 'soak', '--minutes', '0.6', '--robots', '2',
+        [sys.executable, '-m', 'csil_ros.bench.cli', 'soak', '--minutes', '1.0', '--robots', '2',
          '--sample-s', '2', '--pretrain-steps', '100', '--run-dir', str(tmp_path), '--json',
          '--domain-id', str(200 + os.getpid() % 6 * 5 + 4)],  # test_experiment_faults' + 4
-        cwd=REPO, capture_output=True, text=True, timeout=150)
+        cwd=REPO, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report['ended_by'] == 'wall_budget' and report['runner_exit'] == 0
-    assert report['robots'] == 2 and report['minutes'] == 0.6
+    assert report['robots'] == 2 and report['minutes'] == 1.0
     assert report['lost'] == 0 and report['lost_transitions'] == {'0': 0, '1': 0}
     assert min(report['sent_per_robot'].values()) > 0
     assert report['transitions_stored'] == report['transitions_sent']
