@@ -115,7 +115,7 @@ class SimBridgeNode(Node):
         self.tick_period_s = 1.0 / rate
         self._last_tick = None  # realtime: monotonic time of the previous tick
         if self.mode == 'realtime':
-            self.create_timer(1.0 / rate, self._on_tick)
+            self.create_timer(self.tick_period_s, self._on_tick)
         else:
             self.create_timer(value('republish_period_s'), self._republish)
         self.create_timer(value('diagnostics_period_s'), self._report)
