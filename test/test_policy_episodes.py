@@ -28,17 +28,25 @@ def vector(k):
 class Bridge:
     """Plays a lockstep bridge's messages into a tracker and answers like the policy node."""
 
-    def __init__(self, tracker, end_first=False, start_first=True, announce=True):
+    def __init__(self, tracker, end_first=False, start_first=True, announce=True, sent=False):
         """Order of the end event vs the final observation and start event vs the first one."""
         self.tracker, self.end_first, self.start_first = tracker, end_first, start_first
         self.announce = announce  # False: the node missed this start event (started later)
+        self.sent = sent  # give each message its publication time, as DDS source timestamps do
+        self.clock = 0  # publications so far: the publication time of the next one
         self.count = 0  # observations published
         self.version = 1
         self.decisions = []  # (observation value, Decision) of every command sent
 
-    def observe(self, invalid=False):
+    def publication_time(self):
+        """Return the publication time of the next message (None: not given)."""
+        self.clock += 1
+        return self.clock if self.sent else None
+
+    def observe(self, invalid=False, sent=None):
         """Publish the next observation; `invalid`: one no command may be computed from."""
-        self.tracker.observation(None if invalid else vector(self.count))
+        sent = self.publication_time() if sent is None else sent
+        self.tracker.observation(None if invalid else vector(self.count), sent)
         self.count += 1
 
     def answer(self):
@@ -52,18 +60,20 @@ class Bridge:
 
     def episode(self, number, steps, terminated=False, skip=()):
         """Run one episode of `steps` steps; `skip`: steps left unanswered (a timer's view)."""
+        # Taken in the order the flags say, stamped in the order the bridge publishes.
+        start_sent, first_sent = self.publication_time(), self.publication_time()
         if self.start_first and self.announce:
-            self.tracker.start(number)
-        self.observe()
+            self.tracker.start(number, start_sent)
+        self.observe(sent=first_sent)
         if not self.start_first and self.announce:
-            self.tracker.start(number)
+            self.tracker.start(number, start_sent)
         end = {'event': 'end', 'episode': number, 'success': True, 'return': 1.5,
                'terminated': terminated, 'truncated': not terminated, 'steps': steps}
         for step in range(steps + 1):
             if step:
                 if step == steps and self.end_first:
                     self.tracker.end(number, steps, terminated, end)
-                self.observe()
+                self.observe(sent=self.publication_time())
                 if step == steps and not self.end_first:
                     self.tracker.end(number, steps, terminated, end)
             if step not in skip:
@@ -241,6 +251,42 @@ def test_a_tracker_that_starts_mid_run_anchors_at_an_episode_start(end_first):
     columns, obs, _, _ = bridge.take()
     assert columns['episode'].tolist() == [4, 4, 4, 5, 5]
     assert obs[:, 0].tolist() == [0, 1, 2, 4, 5]
+
+
+@pytest.mark.parametrize('start_first', [False, True])
+@pytest.mark.parametrize('end_first', [False, True])
+def test_publication_times_anchor_at_the_first_episode_start(end_first, start_first):
+    # A node that takes the events of one wait before the observations sees (end event, final
+    # observation) then (start event, first observation): one observation since the end,
+    # which counting cannot place. Publication times place the start event in every order.
+    bridge = Bridge(tracker(first_starts=False), end_first=end_first, start_first=start_first,
+                    sent=True)
+    bridge.observe()  # joined in the middle of an episode
+    bridge.answer()
+    final = bridge.publication_time()  # the end event is published after it
+    if end_first:
+        bridge.tracker.end(3, 50, False, {})
+    bridge.observe(sent=final)
+    if not end_first:
+        bridge.tracker.end(3, 50, False, {})
+    bridge.episode(4, 3)
+    bridge.episode(5, 2)
+    assert bridge.tracker.counts['anchor_retries'] == 0
+    columns, obs, _, _ = bridge.take()
+    assert columns['episode'].tolist() == [4, 4, 4, 5, 5]
+    assert obs[:, 0].tolist() == [2, 3, 4, 6, 7]
+
+
+def test_a_start_event_after_two_of_its_observations_waits_for_the_next_one():
+    track = tracker(first_starts=False)
+    track.observation(vector(0), sent=7)
+    track.observation(vector(1), sent=8)
+    track.start(1, sent=6)  # the newest is not the episode's first: which one was is lost
+    assert not track.anchored and track.counts['anchor_retries'] == 1
+    track.end(1, 9, False, {})
+    track.start(2, sent=20)  # nothing published after it yet: the next observation is first
+    track.observation(vector(2), sent=21)
+    assert track.anchored and track.episode.number == 2 and track.episode.count == 1
 
 
 def test_a_start_after_an_ambiguous_count_waits_for_the_next_one():

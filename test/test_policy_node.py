@@ -242,7 +242,7 @@ def test_a_timer_driven_node_on_a_realtime_robot(run):
     client = run['client']
     assert client.commands['/robot_2'], 'the timer-driven node sent no command'
     assert client.spin_until(lambda: client.episodes['/robot_2'], timeout=20.0), \
-        client.policy_status(2)
+        json.dumps(client.policy_status(2))  # a string: pytest shortens a dict
     assert client.spin_until(lambda: len(client.robot_rows(2)[0]['seq']) >= STEPS // 2)
     columns, obs, _, following = client.robot_rows(2)
     assert columns['seq'].tolist() == list(range(len(columns['seq'])))

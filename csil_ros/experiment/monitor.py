@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 from csil_ros.nodes.messages import (DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, EPISODES_TOPIC,
                                      json_from_message, LEARNER_STATUS_TOPIC,
-                                     REPLAY_STATUS_TOPIC, STATUS_QOS)
+                                     REPLAY_STATUS_TOPIC, REPORTS_QOS, STATUS_QOS)
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.node import Node
@@ -56,7 +56,7 @@ class ExperimentMonitor(Node):
         self.published = {}  # robot (str) -> transitions its policy node published (diagnostics)
         for namespace in namespaces:
             topic = f'{namespace}/{EPISODES_TOPIC}' if namespace else EPISODES_TOPIC
-            self.create_subscription(String, topic, self._on_episode, STATUS_QOS)
+            self.create_subscription(String, topic, self._on_episode, REPORTS_QOS)
         self.create_subscription(String, LEARNER_STATUS_TOPIC, self._on_learner, STATUS_QOS)
         self.create_subscription(String, REPLAY_STATUS_TOPIC, self._on_replay, STATUS_QOS)
         self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,

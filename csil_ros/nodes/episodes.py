@@ -9,7 +9,10 @@ its final observation. DDS orders each topic but not the topics among themselves
 event may arrive before or after the final observation, or even after the first observations
 of the next episode (up to LATE_LIMIT): counting places them all the same. What contradicts the
 count is counted as a resync, and nothing is recorded until the tracker is anchored at an
-episode start again (``start``).
+episode start again (``start``). Anchoring needs to know which observation is an episode's
+first; the publication times the middleware gives (DDS source timestamps of the robot's
+process) order the start event among the observations whatever order they were taken in, and
+without them the observations counted since the last end event decide where they can.
 
 A transition is (the observation an action was computed from, that action, the observation the
 next action was computed from, or the episode's final observation). Its flags are known once
@@ -158,6 +161,7 @@ class _Entry:
     version: int = 0  # weights version of that action
     mode: str = None  # the decision's mode for that action
     passed: bool = False  # superseded or refused without an action: never an action source
+    sent: int = None  # publication time (ns) of the message that completed it; None: unknown
     cut: bool = False  # the safe behaviour came after its action: no transition from it
 
 
@@ -202,6 +206,7 @@ class EpisodeTracker:
         self.next_number = None  # number of the episode the next observation opens
         self.ended_mode = None  # mode of the episode that closed last
         self.latest = None  # the newest _Entry
+        self.before_latest = None  # the _Entry before it
         self.last_acted = None  # the newest _Entry with an action
         self.since_end = 0  # new observations since the last end event (or since starting)
         self.seen_end = False
@@ -209,13 +214,18 @@ class EpisodeTracker:
         self.counts = Counter()  # resyncs, invalid observations, dropped transitions, ...
         self.problem = ''  # the latest resync's reason
 
-    def observation(self, observation):
-        """Count a new observation: a float32 vector, or None if no command may use it."""
+    def observation(self, observation, sent: int = None):
+        """
+        Count a new observation: a float32 vector, or None if no command may use it.
+
+        `sent`: its publication time in ns, on the clock of the episode events' `sent`.
+        """
         self.since_end += 1
         previous = self.latest
         if previous is not None and previous.action is None and not previous.passed:
             self._pass(previous)
-        self.latest = entry = _Entry(observation)
+        self.before_latest = previous
+        self.latest = entry = _Entry(observation, sent=sent)
         if observation is None:
             self.counts['invalid_observations'] += 1
             self._pass(entry)
@@ -281,10 +291,10 @@ class EpisodeTracker:
             self.last_acted.cut = True
             self.counts['interrupted'] += 1
 
-    def start(self, number: int):
-        """Take a start event for episode `number`."""
+    def start(self, number: int, sent: int = None):
+        """Take a start event for episode `number`, published at `sent` ns (None: unknown)."""
         if not self.anchored:
-            self._anchor(number)
+            self._anchor(number, sent)
             return
         episode = self.episode
         if episode is None:
@@ -357,20 +367,34 @@ class EpisodeTracker:
             self._publish(number, episode.mode, item)
         episode.held.clear()
 
-    def _anchor(self, number):
+    def _anchor(self, number, sent):
         """Find the first observation of episode `number` from a start event, if certain."""
+        latest, before = self.latest, self.before_latest
+        if sent is not None and latest is not None and latest.sent is not None:
+            # The start event is published right before the first observation.
+            if latest.sent < sent:
+                self.anchored, self.next_number = True, number
+            elif before is None or (before.sent is not None and before.sent < sent):
+                self._anchor_at_latest(number)
+            else:  # the start event came after two or more of its episode's observations
+                self.counts['anchor_retries'] += 1
+            return
         # The bridge publishes (final observation, end event) together and (start event,
         # first observation) together, once the final one was answered. So 0 observations
         # since the end: the next is the first; 2: the newest is; 1: either.
         if self.since_end == 0:
             self.anchored, self.next_number = True, number
         elif self.since_end == 2 and self.seen_end:
-            self.anchored = True
-            self.episode = episode = _Episode(number, entries={0: self.latest}, count=1)
-            if self.latest.action is not None or self.latest.passed:
-                self._unrecord(episode)
+            self._anchor_at_latest(number)
         else:
             self.counts['anchor_retries'] += 1
+
+    def _anchor_at_latest(self, number):
+        """Anchor with the newest observation as the first of episode `number`."""
+        self.anchored = True
+        self.episode = episode = _Episode(number, entries={0: self.latest}, count=1)
+        if self.latest.action is not None or self.latest.passed:
+            self._unrecord(episode)
 
     def _pass(self, entry):
         entry.passed = True

@@ -49,6 +49,16 @@ STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 
+# Episode reports: one per finished episode, and a runner must see every evaluation one. A
+# reader that matched the writer only after the writer matched it (discovery is not symmetric)
+# misses what was published in between, even RELIABLE; TRANSIENT_LOCAL resends the last
+# REPORT_HISTORY to such a reader (and to a monitor started late). VOLATILE readers (the
+# learner's log, which must not take old reports again after a restart) match it too.
+REPORT_HISTORY = 100
+REPORTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REPORT_HISTORY,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 # /diagnostics, as every ROS 2 driver publishes it.
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,

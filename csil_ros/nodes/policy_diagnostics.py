@@ -63,6 +63,7 @@ class PolicyDiagnostics:
             'waiting_for_learner': waiting,
             'accept_until': self._accept_until, 'anchored': tracker.anchored,
             'resyncs': tracker.counts['resyncs'],
+            'anchor_retries': tracker.counts['anchor_retries'],
             'late_end_events': tracker.counts['late_end_events'],
             'late_end_mislabelled': tracker.counts['late_end_mislabelled'],
             'unrecorded_episodes': tracker.counts['unrecorded_episodes'],

@@ -55,8 +55,8 @@ from csil_ros.nodes.messages import (bytes_from_message, DIAGNOSTICS_QOS, DIAGNO
                                      EPISODES_TOPIC, json_from_message,
                                      json_message, LATCHED_QOS, LayoutError,
                                      LEARNER_STATUS_TOPIC, MAX_JSON_CHARS,
-                                     REPLAY_STATUS_TOPIC, rows_message, STATUS_QOS,
-                                     STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
+                                     REPLAY_STATUS_TOPIC, REPORTS_QOS, rows_message,
+                                     STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, WEIGHTS_TOPIC)
 from csil_ros.nodes.outbox import Outbox, TransitionOutbox
 from csil_ros.nodes.parameters import declare, help_text
 from csil_ros.nodes.paths import config_file
@@ -79,6 +79,11 @@ import torch
 
 WARN_THROTTLE_S = 5.0  # at most one warning of a kind this often
 MAX_HELD = 50_000  # transitions (about 16 MB) or reports held while their topic has no reader
+
+
+def _sent(info) -> int:
+    """Return a message's publication time in ns from its message info (None: not given)."""
+    return info.get('source_timestamp') or None  # an rmw without source timestamps gives 0
 
 
 class PolicyNode(PolicyDiagnostics, Node):
@@ -127,7 +132,8 @@ class PolicyNode(PolicyDiagnostics, Node):
 
         # Events first: of the messages ready at one wait, the executor takes them in the
         # order the subscriptions were made, and an end event is due before the next
-        # episode's first observation.
+        # episode's first observation. Both callbacks take the message info: its source
+        # timestamp places a start event among the observations (EpisodeTracker._anchor).
         self._episodes_spec = contract.episodes
         self.create_subscription(message_class(contract.episodes.msgtype),
                                  relative(contract.episodes.topic), self._on_event, QOS)
@@ -145,7 +151,7 @@ class PolicyNode(PolicyDiagnostics, Node):
                                               relative(contract.action.topic), QOS)
         self._transitions = self.create_publisher(Float64MultiArray, TRANSITIONS_TOPIC,
                                                   STREAM_QOS)
-        self._episodes = self.create_publisher(String, EPISODES_TOPIC, STATUS_QOS)
+        self._episodes = self.create_publisher(String, EPISODES_TOPIC, REPORTS_QOS)
         # Held until the replay node (or the runner) reads them, transitions resent until the
         # replay's status shows them stored: csil_ros/nodes/outbox.py.
         self._outbox_rows = TransitionOutbox(self._transitions, lambda row: rows_message(
@@ -172,14 +178,14 @@ class PolicyNode(PolicyDiagnostics, Node):
     def _warn(self, text):
         self.get_logger().warning(text, throttle_duration_sec=WARN_THROTTLE_S)
 
-    def _on_observation(self, topic, msg):
+    def _on_observation(self, topic, msg, info):
         result = self.assembler.add(topic, stamp_ns(msg.header.stamp), msg)
         if result is None:
             return
         _, observation, reason = result
         self._observation, self._observed_at = observation, time.monotonic()
         self._waited = False
-        self.tracker.observation(observation)
+        self.tracker.observation(observation, _sent(info))
         timer = self.p['trigger'] == 'timer'
         self._bad = timer and observation is None  # answered at the next tick
         if observation is None:
@@ -335,7 +341,7 @@ class PolicyNode(PolicyDiagnostics, Node):
             self.counts['refused_status'] += 1
             self._warn(f'unreadable replay status: {err}')
 
-    def _on_event(self, msg):
+    def _on_event(self, msg, info):
         spec = self._episodes_spec
         try:
             text = getattr(msg, spec.field) if spec.field else msg
@@ -353,7 +359,7 @@ class PolicyNode(PolicyDiagnostics, Node):
             self._warn(f'unreadable episode event ({err}): {str(msg)[:200]}')
             return
         if kind == spec.start_value:
-            self.tracker.start(number)
+            self.tracker.start(number, _sent(info))
         elif kind == spec.end_value:
             self.chunks.flush('episode_end')
             self.tracker.end(number, steps, bool(fields.get(spec.terminal_key)), fields)
