@@ -80,19 +80,35 @@ class Client(RosClient):
                                                   stride=len(values))]
         self.command.publish(msg)
 
-    def step(self, values, label=None, timeout=10.0):
-        """Send one command and return the joint state that answers it."""
-        count = len(self.joints)
+    def latest_stamp(self):
+        """Return the stamp of the newest joint state (-1 before any)."""
+        return stamp_ns(self.joints[-1]) if self.joints else -1
+
+    def step(self, values, label=None, timeout=10.0, moves=True):
+        """
+        Send one command and return the joint state that answers it.
+
+        `moves`: the command steps the robot, so the answer is stamped later than every joint
+        state so far (a republished first observation that arrives first is not the answer).
+        False: any next joint state answers (a refused command gets the unchanged one).
+        """
+        count, latest = len(self.joints), self.latest_stamp()
         self.send(values, label)
-        assert self.spin_until(lambda: len(self.joints) > count, timeout), 'no answer'
+        answered = ((lambda: self.latest_stamp() > latest) if moves
+                    else (lambda: len(self.joints) > count))
+        assert self.spin_until(answered, timeout), 'no answer'
         return self.joints[-1]
 
     def reset(self):
-        """Call the reset service; return the response once the new episode's start arrived."""
+        """Call the reset service; return the response once the new episode has started."""
         starts = sum(e['event'] == 'start' for e in self.events)
+        latest = self.latest_stamp()
         future = self.reset_client.call_async(Trigger.Request())
         assert self.spin_until(future.done), 'reset did not answer'
-        assert self.spin_until(lambda: sum(e['event'] == 'start' for e in self.events) > starts)
+        # The start event and the first observation travel on different topics (the reset
+        # takes a control period, so the first observation is stamped later than any before).
+        assert self.spin_until(lambda: sum(e['event'] == 'start' for e in self.events) > starts
+                               and self.latest_stamp() > latest), 'no new episode'
         return future.result()
 
     def fresh_diagnostics(self, timeout=5.0):

@@ -111,7 +111,7 @@ def test_malformed_commands_are_refused_and_counted(bridge):
     malformed = [([1.0, 2.0], None), ([math.nan, 0.0, 0.0], None), ([0.0, math.inf, 0.0], None),
                  ([0.1, 0.2, 0.3], 'wrist_joint,elbow_joint,shoulder_joint'), ([], None)]
     for values, label in malformed:
-        answer = bridge.step(values, label)  # lockstep answers with the unchanged observation
+        answer = bridge.step(values, label, moves=False)  # answered with the unchanged one
         assert stamp_ns(answer) == stamp_ns(last)
         assert list(answer.position) == list(last.position)
     after = bridge.fresh_diagnostics()

@@ -17,9 +17,9 @@ from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS,
-                                     LEARNER_STATUS_TOPIC, rows_from_message, split_rows,
-                                     STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC, TRUNCATED,
-                                     WEIGHTS_TOPIC)
+                                     LEARNER_STATUS_TOPIC, REPORTS_QOS, rows_from_message,
+                                     split_rows, STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC,
+                                     TRUNCATED, WEIGHTS_TOPIC)
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values, stop_all
@@ -73,7 +73,7 @@ class Client(RosClient):
             node.create_subscription(
                 String, f'{namespace}/policy/episodes',
                 lambda msg, ns=namespace: self.episodes[ns].append(json.loads(msg.data)),
-                STATUS_QOS)
+                REPORTS_QOS)
         node.create_subscription(
             Float64MultiArray, TRANSITIONS_TOPIC,
             lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
