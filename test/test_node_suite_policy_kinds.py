@@ -104,7 +104,7 @@ def test_policy_node_hot_swaps_several_versions(finished_run):
     assert versions[0] == 1 and len(versions) >= 3, log[-2000:]
     assert versions == sorted(set(versions))
     rows = json.loads((run_dir / 'metrics.json').read_text())['evaluations']
-    assert [row['env_steps'] for row in rows] == [0, COLLECTED]
+    assert [row['env_steps'] for row in rows] == [0, COLLECTED], json.dumps(rows)
     assert rows[0]['policy_versions'] == [1]  # BC's level
     assert rows[-1]['policy_version'] > 1 and rows[-1]['updates'] > 0
 
