@@ -112,9 +112,11 @@ class Client(RosClient):
         return future.result()
 
     def fresh_diagnostics(self, timeout=5.0):
-        """Return the values of the first /diagnostics status that arrives from now on."""
-        since = time.monotonic()
-        assert self.spin_until(lambda: self.diagnostics and self.diagnostics[-1][0] > since,
+        """Return the values of the first /diagnostics status the bridge stamped from now on."""
+        # The bridge's stamp, not the arrival: a status sent before a command and taken after
+        # its answer holds the counts from before the command (same host, same clock).
+        since = time.time()
+        assert self.spin_until(lambda: self.diagnostics and self.diagnostics[-1][3] > since,
                                timeout), 'no /diagnostics'
         return self.diagnostics[-1][1]
 

@@ -85,7 +85,8 @@ def test_each_command_advances_exactly_one_step(bridge):
         count = len(bridge.joints)
         joints = bridge.step(command)
         step_env(env, command)
-        assert len(bridge.joints) == count + 1
+        # One new observation (the first one may also have been republished meanwhile).
+        assert [m for m in bridge.joints[count:] if stamp_ns(m) != stamp_ns(first)] == [joints]
         assert stamp_ns(joints) - stamp_ns(first) == index * PERIOD_NS  # simulated time
         assert_state(joints, env)
     count = len(bridge.joints)
@@ -170,10 +171,17 @@ def _set(bridge, name, value):
     assert client.wait_for_service(timeout_sec=10)
     request = SetParameters.Request(parameters=[Parameter(
         name=name, value=ParameterValue(type=kind, **{field: value}))])
-    future = client.call_async(request)
-    assert bridge.spin_until(future.done)
+    # "Service ready" means this client matched the server, not the server this client: a
+    # first request can be lost, so it goes again (setting a parameter twice is the same).
+    futures = []
+    for _ in range(5):
+        futures.append(client.call_async(request))
+        if bridge.spin_until(lambda: any(f.done() for f in futures), 2.0):
+            break
     bridge.node.destroy_client(client)
-    return future.result().results[0]
+    done = [f for f in futures if f.done()]
+    assert done, 'no answer to set_parameters'
+    return done[0].result().results[0]
 
 
 def test_read_only_parameters_cannot_change_and_others_can(bridge):

@@ -139,7 +139,7 @@ class _Client(RosClient):
     def __init__(self):
         super().__init__('chunk_test_client', ROS_ENV)
         self.rows = []
-        self.node.create_subscription(
+        self.rows_subscription = self.node.create_subscription(
             Float64MultiArray, TRANSITIONS_TOPIC,
             lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
             STREAM_QOS)
@@ -156,6 +156,11 @@ def test_policy_node_executes_chunks_open_loop_and_swaps_at_chunk_boundaries():
     client = _Client()
     try:
         policies = {v: chunk_policy(v) for v in (1, 2, 3, 4)}
+        # No row before this reader matched the node's writer (the node holds rows only until
+        # its writer matched a reader, and nothing resends them without a replay node); no row
+        # comes before the weights do.
+        assert client.spin_until(
+            lambda: client.rows_subscription.get_publisher_count() > 0, 60.0), 'no policy node'
         client.weights.publish(bytes_message(policy_to_bytes(policies[1], 1, 0)))
         assert client.spin_until(lambda: len(client.rows) >= 2 * STEPS + 20, 60.0), \
             f'{len(client.rows)} rows'

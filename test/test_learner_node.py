@@ -317,6 +317,9 @@ def test_with_the_real_replay_node(tmp_path):
     learner = None
     try:
         assert robot.spin_until(lambda: transitions.get_subscription_count() > 0, 30.0)
+        # The writer matched the replay's reader; rows sent before that reader matched the
+        # writer would be lost (this stand-in does not resend), so give discovery a moment.
+        robot.spin_for(1.0)
         send(rows[:60])  # stored before the learner exists
         learner = LearnerProcess(tmp_path / 'run')
         assert robot.spin_until(lambda: robot.latest('online_transitions') == 60, 60.0), \

@@ -2,7 +2,8 @@
 The policy node as a real process over real DDS, driving a real lockstep bridge.
 
 Robot 0 (root namespace) runs from the start, paced to a learner status that this test plays;
-robot 1 (/robot_1) gets its policy node only late in the run, when weights are already latched.
+robot 1 (/robot_1) gets its policy node (and its bridge) only late in the run, when weights are
+already latched.
 The test publishes the weights (fresh push-sized policies) and reads commands, transitions,
 episode reports and /diagnostics like the replay node and the experiment runner do.
 """
@@ -74,7 +75,7 @@ class Client(RosClient):
                 String, f'{namespace}/policy/episodes',
                 lambda msg, ns=namespace: self.episodes[ns].append(json.loads(msg.data)),
                 REPORTS_QOS)
-        node.create_subscription(
+        self.rows_subscription = node.create_subscription(
             Float64MultiArray, TRANSITIONS_TOPIC,
             lambda msg: self.rows.extend(rows_from_message(msg, OBS_DIM, ACTION_DIM)),
             STREAM_QOS)
@@ -110,9 +111,6 @@ def run():
     """Start both bridges and robot 0's policy node; stop all with SIGINT, check clean exits."""
     processes = {'bridge_0': BridgeProcess('mode:=lockstep', f'seed:={SEED}', ros_env={
         **bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID': str(DOMAIN_ID)})}
-    processes['bridge_1'] = NodeProcess(
-        'sim_bridge.node', ['-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9'],
-        ROS_ENV)
     processes['bridge_2'] = NodeProcess(
         'sim_bridge.node', ['-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0'], ROS_ENV)
     processes['policy_2'] = policy_process(  # stale only after 5 s: a stall would cut a row
@@ -212,8 +210,17 @@ def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
     client = run['client']
     client.weights.publish(bytes_message(weights(3)))
     client.policy_status(0, lambda v: v['weights_version'] == '3')
+    readers = client.rows_subscription.get_publisher_count()
     run['processes']['policy_1'] = policy_process('robot_id:=1', 'swap_at:=episode_end',
                                                   LOCKSTEP_STALE, namespace='/robot_1')
+    # Its robot starts once this client reads the new node's rows: a row published before
+    # this reader matched the writer would be lost (only the replay's acknowledgements make a
+    # policy node resend), and none can come before an observation does.
+    assert client.spin_until(
+        lambda: client.rows_subscription.get_publisher_count() > readers, 30.0)
+    run['processes']['bridge_1'] = NodeProcess(
+        'sim_bridge.node', ['-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9'],
+        ROS_ENV)
     assert client.spin_until(lambda: client.commands['/robot_1'], timeout=30.0)
     assert client.spin_until(lambda: client.episodes['/robot_1'], timeout=10.0)
     report = client.episodes['/robot_1'][0]

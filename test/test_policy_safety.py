@@ -76,6 +76,7 @@ class Robots(RosClient):
         super().__init__('safety_robots', ROS_ENV)
         node = self.node
         self.publishers, self.commands = {}, {}
+        self.last = {}  # namespace -> the messages of its latest observation
         self.stamp = time.time_ns()
         for ns in namespaces:
             self.publishers[ns] = {
@@ -105,8 +106,14 @@ class Robots(RosClient):
                 PoseStamped(), PointStamped())
         msgs[1].pose.position.x, msgs[1].pose.orientation.w = puck_x, 1.0
         msgs[2].point.x, msgs[2].point.y = 0.45, 0.05
-        for msg, key in zip(msgs, ('joints', 'puck', 'goal')):
+        for msg in msgs:
             msg.header.stamp = stamp(self.stamp)
+        self.last[ns] = msgs
+        self.republish(ns)
+
+    def republish(self, ns):
+        """Publish the latest observation of `ns` again, same stamp (as a lockstep bridge does)."""
+        for msg, key in zip(self.last[ns], ('joints', 'puck', 'goal')):
             self.publishers[ns][key].publish(msg)
 
     def start_episode(self, ns, number=0):
@@ -160,11 +167,20 @@ def robots():
         deadline = time.monotonic() + 60.0
         for ns in NODES:  # each node acts once it has the weights and an observation
             client.start_episode(ns)
+            client.observe(ns)
+            # An observation-triggered node gets the first observation again until it answers:
+            # a newer one before the weights were parsed would leave the episode's first
+            # observation unanswered, and the episode unrecorded. A timer node acts on no
+            # observation older than STALE_S, so it gets new ones.
+            timer = 'trigger:=timer' in NODES[ns][1]
             while not client.commands[ns]:
                 assert time.monotonic() < deadline, f'{ns} never commanded'
                 assert processes[ns].process.poll() is None, ns
-                client.observe(ns)
                 client.spin_for(0.2)
+                if timer:
+                    client.observe(ns)
+                else:
+                    client.republish(ns)
         client.spin_for(0.2)
         yield client
     finally:

@@ -92,6 +92,11 @@ def robot():
     client = Robot()
     try:
         client.fresh_status(timeout=60.0)
+        # A one-off observation must not go out before the node's readers matched this
+        # client's writers (matching is not symmetric): wait for ours, then a moment more.
+        assert client.spin_until(lambda: all(p.get_subscription_count() for p in client.topics),
+                                 30.0), 'the node never subscribed'
+        client.spin_for(1.0)
         yield client
     finally:
         client.close()
