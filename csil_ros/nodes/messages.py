@@ -1,9 +1,9 @@
 """
 Every message of the node suite, and every conversion between messages and arrays: one module.
 
-Topic names, types, QoS and layouts are listed in docs/topics.md; this module is what that file
-describes. Only standard messages travel (std_msgs), so any ROS 2 installation can record and
-inspect the traffic with its own tools.
+Topic names, types, QoS and layouts are listed in csil_ros/nodes/README.md; this module is
+what that file describes. Only standard messages travel (std_msgs), so any ROS 2 installation
+can record and inspect the traffic with its own tools.
 
 Arrays go into message fields as ``array.array`` built from bytes and come out with
 ``np.frombuffer``: building a sequence field from a Python list costs about 60 times more
