@@ -4,8 +4,7 @@ import json
 
 from bridge_fixtures import DOMAIN_ID
 from csil_ros.bench.cli import main
-import pytest
-from sim_bridge.tasks import make_expert, make_task, TASK_NAMES
+from sim_bridge import tasks
 
 
 def test_push_report_has_expert_random_and_bridge_rates(capsys):
@@ -20,18 +19,10 @@ def test_push_report_has_expert_random_and_bridge_rates(capsys):
     assert 10 < report['bridge_lockstep_steps_per_s'] < report['raw_steps_per_s']
 
 
-def _task_without_expert():
-    for task in TASK_NAMES:
-        try:
-            make_expert(task, make_task(task))
-        except ValueError:
-            return task
-    pytest.skip('every task has an expert now')
-
-
-def test_task_without_expert_evaluates_random_only(capsys):
-    task = _task_without_expert()
-    assert main(['expert', '--task', task, '--episodes', '2', '--raw-steps', '100',
+def test_task_without_expert_evaluates_random_only(tmp_path, capsys, monkeypatch):
+    # Every locomotion task ships an expert now: hide them, as in a checkout without weights.
+    monkeypatch.setattr(tasks, 'EXPERT_DIR', tmp_path / 'no_experts')
+    assert main(['expert', '--task', 'ant', '--episodes', '2', '--raw-steps', '100',
                  '--bridge-steps', '0', '--json']) == 0
     out = capsys.readouterr().out.strip().splitlines()
     report = json.loads(out[-1])

@@ -5,7 +5,7 @@ The bridge's own messages (sim_bridge.messages, what node.py publishes and the r
 are serialised as over DDS and read back two ways, as rclpy messages (the policy node's
 LiveObservation) and as rosbags messages (the importer's decoder); both must give the env's
 observation. A recorded bag imports through the contract with the expert's own actions, and
-each task's experiment file names its contract and, while its bag is missing, says how to make it.
+each task's experiment file names its contract and, where its bag is missing, says how to make it.
 """
 
 from csil_ros.contract import compile_contract, contract_from_dict, ContractError, load_contract
@@ -186,7 +186,7 @@ def test_experiment_file_uses_the_contract_and_a_missing_bag_says_how_to_record_
     replay = sections['replay']
     assert sections['sim_bridge']['task'] == task and sections['policy']['contract'] == task
     assert replay['contract'] == task and replay['bags'] == [f'sim_bridge/bags/{task}_demos_mcap']
-    replay['bags'] = [str(tmp_path / f'{task}_demos_mcap')]  # not there, as today's bag
+    replay['bags'] = [str(tmp_path / f'{task}_demos_mcap')]  # not there
     with pytest.raises(ValueError) as error:
         load_demonstrations(replay.get)
     text = str(error.value)

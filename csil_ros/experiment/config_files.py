@@ -47,9 +47,8 @@ def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
 
-    Hopper's, HalfCheetah's and Walker2d's bags are bundled; for Ant, `csil-ros train-expert
-    --task ant`, then `csil-ros record-demos --task ant -o sim_bridge/bags/ant_demos_mcap`;
-    until then the replay node exits at start saying so.
+    Every task's bag is bundled in sim_bridge/bags; where one is missing (a copy without it),
+    the replay node exits at start saying how to record it.
     """
     return (f'CSIL finetuning on {title} from 10 demonstrations of a SAC expert.', {
         # 100k steps at CSIL's measured 9.4 updates/s on one thread (README, "Compute") take
