@@ -4,10 +4,12 @@ The sample-efficiency harness: a tiny grid in the reference transport, resumed w
 Learning quality is not checked here (that is what the harness measures); the checks are that a
 grid runs, that finished cells are skipped on a second invocation, that the aggregate holds
 quartiles consistent with the per-run metrics, and that policy kinds are kept apart (results
-keyed by method and kind, resumed from folders made here without training).
+keyed by method and kind, resumed from folders made here without training), and that a run
+whose learner diverges is recorded and skipped in both transports.
 """
 
 import json
+import os
 
 from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
                                               run_label, wall_per_100k_env_steps)
@@ -170,3 +172,31 @@ def test_a_diverging_run_is_recorded_and_the_grid_goes_on(tmp_path, capsys):
     out = capsys.readouterr().out
     assert 'running' not in out
     assert json.loads(out.strip().splitlines()[-1])['diverged'] == [diverged]
+
+
+def test_a_diverging_learner_node_is_recorded_as_in_the_reference_loop(tmp_path, capsys):
+    """
+    Through the node suite: the learner node exits 1, the harness reads its diverged.json.
+
+    The reward learning rate is an int here, as YAML reads it: the harness makes it the float
+    the node's DOUBLE parameter needs (a reward learning rate of 1 diverges within 10 updates).
+    """
+    domain = 5 + os.getpid() % 5  # apart from the other node tests' domains
+    args = ['--transport', 'ros', '--methods', 'csil_mlp', '--seeds', '0', '--env-steps', '400',
+            '--results', str(tmp_path), '--json', '--set', f'experiment.domain_id={domain}',
+            '--set', 'learner.finetune.reward_learning_rate=1'] + TINY  # the node's maximum
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    aggregate = json.loads(out.strip().splitlines()[-1])
+    assert aggregate['transport'] == 'ros' and aggregate['cells'] == []
+    (diverged,) = aggregate['diverged']
+    assert (diverged['label'], diverged['seed']) == ('csil_mlp', 0)
+    assert 'non-finite loss' in diverged['error'], diverged
+    run_dir = tmp_path / 'push' / 'd10' / 'csil_mlp' / 's0'
+    assert (run_dir / 'diverged.json').is_file()
+    assert json.loads((run_dir / 'learner' / 'diverged.json').read_text()) == {
+        'error': diverged['error']}
+    summary = json.loads((run_dir / 'summary.json').read_text())
+    assert summary['exit_codes']['learner']['code'] == 1
+    assert main(args) == 0  # not rerun
+    assert 'running' not in capsys.readouterr().out

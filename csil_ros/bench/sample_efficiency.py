@@ -16,7 +16,8 @@ will; results go to one folder:
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
 runs can be looked at while they go; such cells list `unfinished_seeds`.
 
-A reference-loop run whose learner diverges (a non-finite loss) does not stop the grid: its
+A run whose learner diverges (a non-finite loss) does not stop the grid, in either transport
+(through the node suite the learner node leaves learner/diverged.json and exits 1): its
 folder gets a diverged.json with the error, the grid goes on, and the run is listed under
 `diverged` in the aggregate and below the table in results.md; it is not rerun (the learner is
 deterministic under its seed) until that file is removed.
@@ -46,9 +47,11 @@ from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
 from csil_ros.core.stop_request import RunStopped
+from csil_ros.experiment.cli import settings_from
 from csil_ros.experiment.config_files import CONFIG_DIR
-from csil_ros.experiment.runner import Experiment, ExperimentSettings, load_parameter_file
+from csil_ros.experiment.runner import Experiment, ExperimentError, load_parameter_file
 from csil_ros.importer.cli import import_demonstrations
+from csil_ros.nodes.learner_parameters import run_paths
 from csil_ros.nodes.paths import config_file, data_path
 from csil_ros.reference.loop import ReferenceConfig, run
 import numpy as np
@@ -82,26 +85,47 @@ def parse_override(text: str):
 
 
 def experiment_sections(task: str, overrides: list) -> dict:
-    """Read the task's experiment file and apply (section, dotted name, value) overrides."""
+    """
+    Read the task's experiment file and apply (section, dotted name, value) overrides.
+
+    A whole number given for a parameter the file holds as a float becomes a float: YAML reads
+    `reward_learning_rate=1000` as an int, which a node's DOUBLE parameter refuses.
+    """
     sections = load_parameter_file(CONFIG_DIR / f'experiment_{task}.yaml')
     for section, name, value in overrides:
         *groups, leaf = name.split('.')
         target = sections[section]
         for group in groups:
             target = target.setdefault(group, {})
+        if isinstance(target.get(leaf), float) and type(value) is int:
+            value = float(value)
         target[leaf] = value
     return sections
 
 
 def run_ros(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
-    """Run one cell through the node suite; return its evaluation rows."""
+    """
+    Run one cell through the node suite; return its evaluation rows.
+
+    The runner's settings (timeouts, domain) come from the experiment file's own section, as
+    `csil-ros experiment` takes them. A learner that diverged leaves its diverged.json and
+    exits 1; that is raised as FloatingPointError, as the reference loop raises it.
+    """
     sections = experiment_sections(task, overrides)
     sections['learner'].update({'method': method, 'seed': seed})
     sections['sim_bridge']['seed'] = seed
     sections['replay']['demo_episodes'] = demos
     if env_steps:
         sections['policy']['max_env_steps'] = env_steps
-    Experiment(sections, ExperimentSettings(), run_dir, progress=False).run()
+    settings = settings_from({**sections.get('experiment', {}), 'run_dir': str(run_dir)})
+    diverged = run_paths(str(run_dir / 'learner'))['diverged']
+    diverged.unlink(missing_ok=True)  # an earlier attempt's, whose marker was removed
+    try:
+        Experiment(sections, settings, run_dir, progress=False).run()
+    except ExperimentError as error:
+        if error.node == 'learner' and diverged.is_file():
+            raise FloatingPointError(json.loads(diverged.read_text())['error']) from error
+        raise
     return load_rows(run_dir)
 
 

@@ -13,7 +13,8 @@ accept_until) and /diagnostics once a second. TensorBoard scalars go to run_dir/
 SIGINT or SIGTERM stops the worker at its next update (or pretraining metrics step), writes the
 final weights (run_dir/policy.safetensors, published too) and checkpoint, and exits 0; a worker
 that fails (a diverged update, a policy file of another architecture) makes the node exit 1
-without overwriting the last good checkpoint.
+without overwriting the last good checkpoint; a diverged update also leaves
+run_dir/diverged.json with the error, which the sample-efficiency harness records.
 """
 
 import argparse

@@ -202,4 +202,5 @@ def run_paths(run_dir: str) -> dict:
     """Return the files of a run folder."""
     root = Path(run_dir).expanduser()
     return {'root': root, 'checkpoint': root / 'checkpoint.pt',
-            'policy': root / 'policy.safetensors', 'tensorboard': root / 'tensorboard'}
+            'policy': root / 'policy.safetensors', 'tensorboard': root / 'tensorboard',
+            'diverged': root / 'diverged.json'}  # written by a worker whose update diverged

@@ -23,6 +23,7 @@ Nothing here imports ROS: the node passes `publish(data)` and `notify()` callabl
 
 from collections import deque
 from dataclasses import dataclass
+import json
 from pathlib import Path
 import threading
 import time
@@ -122,6 +123,11 @@ class LearnerWorker(threading.Thread):
             self._train()
         except Stopped:
             pass
+        except FloatingPointError as diverged:  # a non-finite loss: rerunning diverges again
+            self.error = traceback.format_exc()
+            self.logger.error(f'learner worker diverged:\n{self.error}')
+            # What the sample-efficiency harness records, as for the reference loop's runs.
+            self.settings.paths['diverged'].write_text(json.dumps({'error': str(diverged)}))
         except Exception:  # the node reports it and exits non-zero; no checkpoint of this state
             self.error = traceback.format_exc()
             self.logger.error(f'learner worker failed:\n{self.error}')
