@@ -215,7 +215,9 @@ def test_learner_trains_paced_then_resumes_from_its_checkpoint(stand_in, tmp_pat
         assert stand_in.spin_until(lambda: stand_in.latest('online_transitions') == total
                                    and stand_in.latest('updates') == limiter.allowed_updates(
                                        total)), learner.output()
-        assert 110 in stand_in.requests  # after = the last replay_seq held before the gap
+        # It asked for the lost row 111: after = the last replay_seq it held in order, 110, or
+        # less where not all of rows 101-110 had been taken when the gap showed (1 run in ~100).
+        assert any(100 <= after <= 110 for after in stand_in.requests[1:]), stand_in.requests
         # A paced producer: one transition whenever accept_until lets it (lockstep, tolerance
         # 0); 30 of them within 25 s, where the 1 s status timer alone would take 30 s.
         start, seq = time.monotonic(), 161
