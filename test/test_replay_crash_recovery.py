@@ -190,9 +190,11 @@ def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
                     and last['per_robot'].get('0') == int(values['transitions']))
         assert client.spin_until(settled, 60.0), (client.policy, client.statuses[-1:])
         status, values = client.statuses[-1], client.policy
+        client.spin_until(lambda: False, 0.5)  # take what is still in flight of the live stream
         client.stream.clear()  # the live stream of both runs: read the store back instead
         client.requests.publish(messages.json_message({'learner': 'test', 'after': 0}))
-        assert client.spin_until(lambda: sum(map(len, client.stream)) >= status['stored'], 20.0)
+        assert client.spin_until(lambda: client.stream and len(np.unique(np.concatenate(
+            client.stream)[:, 0])) >= status['stored'], 20.0)
     finally:
         client.close()
         codes = {name: process.stop() for name, process in processes.items()}
@@ -202,6 +204,9 @@ def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
     transitions = int(values['transitions'])
     assert transitions >= COLLECT_STEPS > stored_at_kill
     stored = np.concatenate(client.stream)
+    # A live row that was still in flight at the clear repeats the answer's row of its
+    # replay_seq; a duplicate in the store would have a replay_seq of its own (caught below).
+    stored = stored[np.unique(stored[:, 0], return_index=True)[1]]
     assert stored[:, 0].tolist() == list(range(1, transitions + 1))  # replay_seq, no hole
     seqs = stored[:, 2].astype(int)
     assert sorted(seqs.tolist()) == list(range(transitions))  # every seq once
