@@ -117,7 +117,7 @@ def run_ros(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
     sections['replay']['demo_episodes'] = demos
     if env_steps:
         sections['policy']['max_env_steps'] = env_steps
-    settings = settings_from({**sections.get('experiment', {}), 'run_dir': str(run_dir)})
+    settings = settings_from(sections.get('experiment', {}))
     diverged = run_paths(str(run_dir / 'learner'))['diverged']
     diverged.unlink(missing_ok=True)  # an earlier attempt's, whose marker was removed
     try:

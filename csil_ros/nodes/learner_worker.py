@@ -123,14 +123,12 @@ class LearnerWorker(threading.Thread):
             self._train()
         except Stopped:
             pass
-        except FloatingPointError as diverged:  # a non-finite loss: rerunning diverges again
-            self.error = traceback.format_exc()
-            self.logger.error(f'learner worker diverged:\n{self.error}')
-            # What the sample-efficiency harness records, as for the reference loop's runs.
-            self.settings.paths['diverged'].write_text(json.dumps({'error': str(diverged)}))
-        except Exception:  # the node reports it and exits non-zero; no checkpoint of this state
+        except Exception as failure:  # the node reports it, exits 1, checkpoints nothing of it
             self.error = traceback.format_exc()
             self.logger.error(f'learner worker failed:\n{self.error}')
+            if isinstance(failure, FloatingPointError):  # a non-finite loss: reruns diverge too
+                # What the sample-efficiency harness records, as for the reference loop's runs.
+                self.settings.paths['diverged'].write_text(json.dumps({'error': str(failure)}))
         finally:
             self._finish()
 
