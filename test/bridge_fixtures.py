@@ -1,18 +1,18 @@
 """
 The bridge node as a separate process, and a plain rclpy client (no project code) to drive it.
 
-Both run on this test run's own ROS domain (100 + pid % 100) with discovery limited to the
+Both run on this test run's own ROS domain (domains.py) with discovery limited to the
 host, so parallel runs and other robots on the network never meet them.
 """
 
 import contextlib
 import json
-import os
 from pathlib import Path
 import signal
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+from domains import domain_id
 from geometry_msgs.msg import PointStamped, PoseStamped
 from rclpy.qos import QoSProfile
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 100 + os.getpid() % 100
+DOMAIN_ID = domain_id('bridge')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
 
 

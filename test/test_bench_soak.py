@@ -7,12 +7,12 @@ then the counts settle, so every transition a policy node published is in the re
 """
 
 import json
-import os
 from pathlib import Path
 import subprocess
 import sys
 
 from csil_ros.bench.soak import growth, process_name, rate
+from domains import domain_id
 
 REPO = Path(__file__).resolve().parents[1]
 NODES = ['learner', 'policy_0', 'policy_1', 'replay', 'runner', 'sim_bridge_0', 'sim_bridge_1']
@@ -25,7 +25,7 @@ def test_a_short_soak_loses_nothing_and_samples_every_process(tmp_path):
     result = subprocess.run(
         [sys.executable, '-m', 'csil_ros.bench.cli', 'soak', '--minutes', '1.0', '--robots', '2',
          '--sample-s', '2', '--pretrain-steps', '100', '--run-dir', str(tmp_path), '--json',
-         '--domain-id', str(200 + os.getpid() % 6 * 5 + 4)],  # test_experiment_faults' + 4
+         '--domain-id', str(domain_id('bench_soak'))],
         cwd=REPO, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = json.loads(result.stdout.strip().splitlines()[-1])

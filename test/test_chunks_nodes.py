@@ -6,7 +6,6 @@ over real DDS on a lockstep bridge sending H commands per policy call.
 """
 
 import logging
-import os
 import time
 
 import bridge_fixtures
@@ -25,13 +24,14 @@ from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS, row
                                      split_rows, STREAM_QOS, transition_row, TRANSITIONS_TOPIC,
                                      TRUNCATED, WEIGHTS_TOPIC)
 from csil_ros.nodes.safety import CommandGuard
+from domains import domain_id
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, stop_all
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 import torch
 
-DOMAIN_ID = 190 + os.getpid() % 40
+DOMAIN_ID = domain_id('chunks')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 OBS_DIM, ACTION_DIM, CHUNK, STEPS = 16, 3, 4, 100  # push

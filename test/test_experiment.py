@@ -10,16 +10,16 @@ runner says which one and stops the rest.
 """
 
 import json
-import os
 from pathlib import Path
 import subprocess
 import sys
 
 from csil_ros.experiment.config_files import write_changed
+from domains import domain_id
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 60 + os.getpid() % 30
+DOMAIN_ID = domain_id('experiment')
 TINY = {
     'learner': {'bc': {'steps': 300}, 'critic_pretrain': {'steps': 200},
                 'min_online_transitions': 200, 'publish_every_updates': 50,

@@ -17,10 +17,10 @@ import sys
 import time
 
 from csil_ros.experiment.processes import NodeSpec, ProcessGroup
+from domains import domain_id
 from test_experiment import _params_file, TINY
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_BASE = 200 + os.getpid() % 6 * 5  # 200 .. 229: one per run below, apart from the others
 NODES = ('learner', 'policy_0', 'replay', 'sim_bridge_0')
 SHELL = '$(touch {0}) `touch {0}` ;touch {0}'  # run as shell code, these create the file
 
@@ -95,7 +95,7 @@ def _gone(run_dir, timeout=20.0):
 def test_sigint_stops_every_node_cleanly_and_says_interrupted(tmp_path):
     marker = tmp_path / 'shell-ran'
     run_dir = tmp_path / ('run ' + SHELL.format(marker))  # passed as one argument, literally
-    runner = _start(_params_file(tmp_path, TINY), run_dir, DOMAIN_BASE)
+    runner = _start(_params_file(tmp_path, TINY), run_dir, domain_id('experiment_faults', 0))
     _wait_all_up(runner, run_dir)
     time.sleep(1.0)
     runner.send_signal(signal.SIGINT)
@@ -113,7 +113,7 @@ def test_sigint_stops_every_node_cleanly_and_says_interrupted(tmp_path):
 
 def test_a_node_killed_mid_run_is_named_and_the_others_stop(tmp_path):
     run_dir = tmp_path / 'run'
-    runner = _start(_params_file(tmp_path, TINY), run_dir, DOMAIN_BASE + 1)
+    runner = _start(_params_file(tmp_path, TINY), run_dir, domain_id('experiment_faults', 1))
     pids = _wait_all_up(runner, run_dir)
     time.sleep(1.0)
     os.kill(pids['replay'], signal.SIGKILL)
@@ -130,7 +130,7 @@ def test_a_node_killed_mid_run_is_named_and_the_others_stop(tmp_path):
 
 def test_sigkill_of_the_runner_leaves_no_orphan(tmp_path):
     run_dir = tmp_path / 'run'
-    runner = _start(_params_file(tmp_path, TINY), run_dir, DOMAIN_BASE + 2)
+    runner = _start(_params_file(tmp_path, TINY), run_dir, domain_id('experiment_faults', 2))
     pids = _wait_all_up(runner, run_dir)
     runner.kill()
     runner.communicate()
@@ -148,8 +148,9 @@ def test_sigkill_of_the_runner_leaves_no_orphan(tmp_path):
 def test_arguments_never_pass_through_a_shell(tmp_path):
     marker = tmp_path / 'shell-ran'
     value = SHELL.format(marker)
-    group = ProcessGroup(tmp_path / 'logs', {'ROS_DOMAIN_ID': str(DOMAIN_BASE + 3),
-                                             'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'})
+    env = {'ROS_DOMAIN_ID': str(domain_id('experiment_faults', 3)),
+           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    group = ProcessGroup(tmp_path / 'logs', env)
     process = group.start(NodeSpec('policy', 'csil_ros.nodes.policy_node',
                                    ['-p', f'contract:={value}']))
     process.process.wait(timeout=60.0)  # a contract that does not exist: exit 1

@@ -7,7 +7,6 @@ learner runs with small networks and 50 pretraining steps so that a run takes se
 """
 
 import json
-import os
 from pathlib import Path
 import signal
 import time
@@ -29,13 +28,14 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTR
                                      TRANSITIONS_TOPIC, TRUNCATED,
                                      WEIGHTS_TOPIC)
 from diagnostic_msgs.msg import DiagnosticArray
+from domains import domain_id
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import yaml
 
-DOMAIN_ID = 190 + os.getpid() % 40
+DOMAIN_ID = domain_id('learner')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 OBS_DIM, ACTION_DIM = 16, 3

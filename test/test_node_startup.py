@@ -16,6 +16,7 @@ import threading
 import time
 
 from csil_ros.nodes.startup import construct, spin_until_shutdown
+from domains import domain_id
 import pytest
 import rclpy
 from rclpy.node import Node
@@ -24,7 +25,7 @@ from std_msgs.msg import String
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 15 + os.getpid() % 5  # apart from the other node tests' domains
+DOMAIN_ID = domain_id('node_startup')
 
 
 class Refusing(Node):

@@ -13,7 +13,6 @@ the runs without it; the other kinds ran 250 updates without it in every run (of
 """
 
 import json
-import os
 from pathlib import Path
 import re
 import subprocess
@@ -21,10 +20,11 @@ import sys
 
 from csil_ros.core.serialization import policy_info
 from csil_ros.experiment.config_files import write_changed
+from domains import domain_id
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 50 + os.getpid() % 10  # apart from the other node tests' domains
+DOMAIN_ID = domain_id('node_suite_policy_kinds')
 KINDS = ('flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
 CLIPPED = {'flow_mlp': 10.0}  # kind -> finetune.reward_grad_clip
 PRETRAIN_STEPS = 30

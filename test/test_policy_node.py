@@ -9,7 +9,6 @@ episode reports and /diagnostics like the replay node and the experiment runner 
 """
 
 import json
-import os
 import time
 
 import bridge_fixtures
@@ -21,6 +20,7 @@ from csil_ros.nodes.messages import (bytes_message, EVALUATION, LATCHED_QOS,
                                      LEARNER_STATUS_TOPIC, REPORTS_QOS, rows_from_message,
                                      split_rows, STATUS_QOS, STREAM_QOS, TRANSITIONS_TOPIC,
                                      TRUNCATED, WEIGHTS_TOPIC)
+from domains import domain_id
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values, stop_all
@@ -28,7 +28,7 @@ from sim_bridge.tasks import make_task
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-DOMAIN_ID = 150 + os.getpid() % 40
+DOMAIN_ID = domain_id('policy_node')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 OBS_DIM, ACTION_DIM, STEPS = 16, 3, 100  # push: 100 steps per episode

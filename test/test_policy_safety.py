@@ -12,7 +12,6 @@ bookkeeping's interrupt) are tested directly at the end.
 
 import json
 import math
-import os
 import time
 
 from csil_ros.core.config import PolicyConfig
@@ -24,6 +23,7 @@ from csil_ros.nodes.messages import bytes_message, LATCHED_QOS, MAX_JSON_CHARS, 
 from csil_ros.nodes.outbox import Outbox
 from csil_ros.nodes.safety import CommandGuard
 from diagnostic_msgs.msg import DiagnosticStatus
+from domains import domain_id
 from geometry_msgs.msg import PointStamped, PoseStamped
 import numpy as np
 import pytest
@@ -34,7 +34,7 @@ from sim_bridge.messages import QOS, stamp
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-DOMAIN_ID = 20 + os.getpid() % 20  # apart from the other node tests' domains
+DOMAIN_ID = domain_id('policy_safety')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 JOINTS = ['shoulder_joint', 'elbow_joint', 'wrist_joint']

@@ -10,7 +10,6 @@ lost the first transitions of its first episode.
 """
 
 import json
-import os
 import time
 
 from csil_ros.core.config import PolicyConfig
@@ -18,6 +17,7 @@ from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
 from csil_ros.nodes.messages import (bytes_message, LATCHED_QOS, LEARNER_STATUS_TOPIC,
                                      STATUS_QOS, WEIGHTS_TOPIC)
+from domains import domain_id
 from geometry_msgs.msg import PointStamped, PoseStamped
 import numpy as np
 import pytest
@@ -27,7 +27,7 @@ from sim_bridge.messages import QOS, stamp
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 import torch
 
-DOMAIN_ID = 90 + os.getpid() % 10  # apart from the other node tests' domains
+DOMAIN_ID = domain_id('policy_waits')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 STALE_S = 1.5  # s: well above a stall of this process under load (CI)

@@ -8,7 +8,6 @@ it on the same store, and checks that in the end the store holds every seq of th
 once, and that a learner reading the store by replay_seq counts each transition once.
 """
 
-import os
 import signal
 
 from csil_ros.core.rate_limiter import RateLimiter
@@ -16,13 +15,14 @@ from csil_ros.nodes import messages
 from csil_ros.nodes.learner_stream import StreamTracker
 from csil_ros.nodes.outbox import RESEND_AFTER_STATUSES, TransitionOutbox
 from diagnostic_msgs.msg import DiagnosticArray
+from domains import domain_id
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from test_policy_node import weights
 
-DOMAIN_ID = 40 + os.getpid() % 10  # apart from the other node tests' domains
+DOMAIN_ID = domain_id('replay_crash_recovery')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'OMP_NUM_THREADS': '1'}
 OBS_DIM, ACTION_DIM = 16, 3  # push

@@ -7,7 +7,6 @@ requests, the status counts, a restart on the same store and a clean exit on SIG
 """
 
 import json
-import os
 from pathlib import Path
 import shutil
 import signal
@@ -19,6 +18,7 @@ from csil_ros.core.data import DemonstrationSet, transitions_from_episodes
 from csil_ros.nodes import messages
 from csil_ros.nodes.replay_node import PARAMETERS
 from diagnostic_msgs.msg import DiagnosticArray
+from domains import domain_id
 import numpy as np
 import pytest
 from ros_clients import NodeProcess, ros_parameters, RosClient, status_values
@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / 'sim_bridge' / 'bags' / 'push_demos_mcap'
-DOMAIN_ID = 185 + os.getpid() % 30  # apart from the bridge tests' 100 + pid % 100 where it can
+DOMAIN_ID = domain_id('replay_node')
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
 OBS, ACT = 4, 2
 

@@ -9,13 +9,13 @@ whose learner diverges is recorded and skipped in both transports.
 """
 
 import json
-import os
 
 from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
                                               run_label, wall_per_100k_env_steps)
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
+from domains import domain_id
 import numpy as np
 import pytest
 
@@ -181,7 +181,7 @@ def test_a_diverging_learner_node_is_recorded_as_in_the_reference_loop(tmp_path,
     The reward learning rate is an int here, as YAML reads it: the harness makes it the float
     the node's DOUBLE parameter needs (a reward learning rate of 1 diverges within 10 updates).
     """
-    domain = 5 + os.getpid() % 5  # apart from the other node tests' domains
+    domain = domain_id('sample_efficiency')
     args = ['--transport', 'ros', '--methods', 'csil_mlp', '--seeds', '0', '--env-steps', '400',
             '--results', str(tmp_path), '--json', '--set', f'experiment.domain_id={domain}',
             '--set', 'learner.finetune.reward_learning_rate=1'] + TINY  # the node's maximum

@@ -23,6 +23,7 @@ from csil_ros.core.serialization import policy_from_bytes, policy_info, PolicyFo
 from csil_ros.nodes.messages import (bytes_from_message, bytes_message, json_from_message,
                                      LayoutError, MAX_JSON_CHARS, MAX_ROWS, rows_from_message,
                                      rows_message)
+from domains import domain_id
 import numpy as np
 import pytest
 from safetensors.numpy import save as save_safetensors
@@ -32,8 +33,7 @@ import torch
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-# 10 .. 14: apart from the other node tests' domains (test_replay_crash_recovery has 40 .. 49)
-ROS_ENV = {'ROS_DOMAIN_ID': str(10 + os.getpid() % 5),
+ROS_ENV = {'ROS_DOMAIN_ID': str(domain_id('security')),
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'OMP_NUM_THREADS': '1'}
 
 
