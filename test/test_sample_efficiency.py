@@ -9,6 +9,7 @@ whose learner diverges is recorded and skipped in both transports.
 """
 
 import json
+import shutil
 
 from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
                                               run_label, wall_per_100k_env_steps)
@@ -72,6 +73,7 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
         walls.append(1e5 / 200 * (rows[-1]['wall_s'] - rows[0]['wall_s']))
     assert cell['wall_s_per_100k_env_steps'] == pytest.approx(np.median(walls)) and walls[0] > 0
     assert (tmp_path / 'push_d10.png').stat().st_size > 10_000
+    assert not (tmp_path / 'push_by_demos.png').exists()  # one demonstration count
     header, _, row = (tmp_path / 'results.md').read_text().splitlines()
     assert header.startswith('| task | demos | method | seeds | BC | final median (IQR)')
     assert row.startswith(f'| push | 10 | csil | 2 | {cell["bc_median"]:.2f} | '
@@ -200,3 +202,16 @@ def test_a_diverging_learner_node_is_recorded_as_in_the_reference_loop(tmp_path,
     assert summary['exit_codes']['learner']['code'] == 1
     assert main(args) == 0  # not rerun
     assert 'running' not in capsys.readouterr().out
+
+
+def test_no_run_plots_final_scores_by_demonstration_count(tmp_path, capsys):
+    """A task with runs at two demonstration counts gets one figure over them, and two cells."""
+    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0', '--env-steps',
+            '400', '--results', str(tmp_path), '--json'] + TINY
+    assert main(args) == 0
+    shutil.copytree(tmp_path / 'push' / 'd10', tmp_path / 'push' / 'd1')  # as if run with 1
+    capsys.readouterr()
+    assert main(args + ['--demos', '1', '10', '--no-run']) == 0
+    cells = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['cells']
+    assert [cell['demos'] for cell in cells] == [1, 10]
+    assert (tmp_path / 'push_by_demos.png').stat().st_size > 10_000

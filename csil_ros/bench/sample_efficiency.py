@@ -11,6 +11,7 @@ will; results go to one folder:
     <results>/aggregate.json                     every cell's curves and summary figures
     <results>/results.md                         the table of final scores per task and demos
     <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
+    <results>/<task>_by_demos.png                final scores by demonstration count (2 or more)
 
 `--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
@@ -42,7 +43,7 @@ import json
 from pathlib import Path
 import sys
 
-from csil_ros.bench.sample_efficiency_plots import plot_cell
+from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell
 from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
@@ -328,6 +329,9 @@ def run_grid(args) -> dict:
                       + (f', seeds {unfinished} unfinished' if unfinished else ''), flush=True)
             if cells:
                 plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
+        mine = [cell for cell in aggregate['cells'] if cell['task'] == task]
+        if len({cell['demos'] for cell in mine}) > 1:
+            plot_by_demos(results / f'{task}_by_demos.png', task, mine)
     return aggregate
 
 

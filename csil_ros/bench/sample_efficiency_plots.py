@@ -1,4 +1,4 @@
-"""Learning-curve figure of one (task, demonstration count) cell of the sample-efficiency grid."""
+"""Figures of the sample-efficiency grid: learning curves per cell, final scores by demonstrations."""
 
 from collections import defaultdict
 from pathlib import Path
@@ -35,6 +35,49 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
     ax.set_xlabel('environment steps')
     ax.set_ylabel('success rate' if task == 'push' else 'normalised return')
     ax.set_title(f'{task}, {demos} demonstrations: median and quartiles over seeds')
+    ax.grid(alpha=0.3)
+    ax.legend(loc='best', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_by_demos(path: Path, task: str, cells: list) -> None:
+    """
+    Final median and quartiles per label against the demonstration count, BC's median dashed.
+
+    ``cells`` are one task's aggregate cells over two or more demonstration counts; each tick
+    names the collected steps its cells ended at, since budgets may differ between counts.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    counts = sorted({cell['demos'] for cell in cells})
+    position = {demos: index for index, demos in enumerate(counts)}
+    labels = sorted({cell['label'] for cell in cells})
+    width = 0.3 / max(len(labels), 1)
+    bc = defaultdict(list)
+    for offset, label in enumerate(labels):
+        mine = sorted((cell for cell in cells if cell['label'] == label), key=lambda c: c['demos'])
+        x = [position[cell['demos']] + (offset - (len(labels) - 1) / 2) * width for cell in mine]
+        median = [cell['final_median'] for cell in mine]
+        errors = [[m - cell['final_q25'] for m, cell in zip(median, mine)],
+                  [cell['final_q75'] - m for m, cell in zip(median, mine)]]
+        seeds = '/'.join(str(len(cell['seeds'])) for cell in mine)
+        ax.errorbar(x, median, yerr=errors, marker='o', capsize=3, linewidth=1,
+                    label=f'{label} (seeds {seeds})')
+        for cell in mine:
+            bc[cell['demos']].append(cell['bc_median'])
+    bc_x = [position[demos] for demos in sorted(bc)]
+    bc_y = [sum(levels) / len(levels) for _, levels in sorted(bc.items())]
+    ax.plot(bc_x, bc_y, color='black', linestyle='--', marker='_', markersize=14, label='BC')
+    ends = {demos: sorted({cell['env_steps'][-1] for cell in cells if cell['demos'] == demos})
+            for demos in counts}
+    ax.set_xticks(range(len(counts)),
+                  [f'{demos}\n' + ', '.join(f'{end / 1000:g}k' for end in ends[demos]) + ' steps'
+                   for demos in counts])
+    ax.set_xlabel('demonstrations (and collected steps at the final evaluation)')
+    ax.set_ylabel('final success rate' if task == 'push' else 'final normalised return')
+    ax.set_title(f'{task}: final score, median and quartiles over seeds')
     ax.grid(alpha=0.3)
     ax.legend(loc='best', fontsize=8)
     fig.tight_layout()
