@@ -1,4 +1,4 @@
-"""Figures of the sample-efficiency grid: learning curves per cell, final scores by demonstrations."""
+"""Figures of the sample-efficiency grid: learning curves per cell, final scores by demos."""
 
 from collections import defaultdict
 from pathlib import Path
@@ -44,7 +44,7 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
 
 def plot_by_demos(path: Path, task: str, cells: list) -> None:
     """
-    Final median and quartiles per label against the demonstration count, BC's median dashed.
+    Plot final median and quartiles per label against demonstrations, BC's median dashed.
 
     ``cells`` are one task's aggregate cells over two or more demonstration counts; each tick
     names the collected steps its cells ended at, since budgets may differ between counts.
