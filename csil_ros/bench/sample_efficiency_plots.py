@@ -9,6 +9,19 @@ matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+def _save(fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> None:
+    """Label, grid and legend ``ax``, write ``fig`` to ``path`` (its folder made) and close it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc='best', fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
     """
     Median and quartile band per label against env steps, BC's median level dashed.
@@ -16,7 +29,6 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
     One BC level per policy kind (cell['policy_kind']): each kind has its own BC policy. The
     legend counts a cell's seeds and, of them, the unfinished runs (`--no-run` aggregates).
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     bc_levels = defaultdict(list)
     for label, cell in cells.items():
@@ -32,14 +44,9 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
         level = sum(levels) / len(levels)
         name = f'BC {kind}' if len(bc_levels) > 1 else 'BC'
         ax.axhline(level, color='black', linestyle=style, label=f'{name} ({level:.2f})')
-    ax.set_xlabel('environment steps')
-    ax.set_ylabel('success rate' if task == 'push' else 'normalised return')
-    ax.set_title(f'{task}, {demos} demonstrations: median and quartiles over seeds')
-    ax.grid(alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(fig, ax, path, 'environment steps',
+          'success rate' if task == 'push' else 'normalised return',
+          f'{task}, {demos} demonstrations: median and quartiles over seeds')
 
 
 def plot_by_demos(path: Path, task: str, cells: list) -> None:
@@ -49,7 +56,6 @@ def plot_by_demos(path: Path, task: str, cells: list) -> None:
     ``cells`` are one task's aggregate cells over two or more demonstration counts; each tick
     names the collected steps its cells ended at, since budgets may differ between counts.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     counts = sorted({cell['demos'] for cell in cells})
     position = {demos: index for index, demos in enumerate(counts)}
@@ -75,11 +81,6 @@ def plot_by_demos(path: Path, task: str, cells: list) -> None:
     ax.set_xticks(range(len(counts)),
                   [f'{demos}\n' + ', '.join(f'{end / 1000:g}k' for end in ends[demos]) + ' steps'
                    for demos in counts])
-    ax.set_xlabel('demonstrations (and collected steps at the final evaluation)')
-    ax.set_ylabel('final success rate' if task == 'push' else 'final normalised return')
-    ax.set_title(f'{task}: final score, median and quartiles over seeds')
-    ax.grid(alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(fig, ax, path, 'demonstrations (and collected steps at the final evaluation)',
+          'final success rate' if task == 'push' else 'final normalised return',
+          f'{task}: final score, median and quartiles over seeds')
