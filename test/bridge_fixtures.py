@@ -22,6 +22,7 @@ from std_srvs.srv import Trigger
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = domain_id('bridge')
+SETTLE_S = 0.3  # s: a reset takes in what was already sent before it returns
 ROS_ENV = {'ROS_DOMAIN_ID': str(DOMAIN_ID), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
 
 
@@ -101,14 +102,20 @@ class Client(RosClient):
 
     def reset(self):
         """Call the reset service; return the response once the new episode has started."""
-        starts = sum(e['event'] == 'start' for e in self.events)
         latest = self.latest_stamp()
         future = self.reset_client.call_async(Trigger.Request())
         assert self.spin_until(future.done), 'reset did not answer'
+        # The start event of the episode the answer names ('episode N started', node.py), not
+        # any new one: the bridge's first start event can still be on its way when a test
+        # begins, and arrived after the reset under load (CI at d5afd35).
+        episode = int(future.result().message.split()[1])
         # The start event and the first observation travel on different topics (the reset
         # takes a control period, so the first observation is stamped later than any before).
-        assert self.spin_until(lambda: sum(e['event'] == 'start' for e in self.events) > starts
+        assert self.spin_until(lambda: {'event': 'start', 'episode': episode} in self.events
                                and self.latest_stamp() > latest), 'no new episode'
+        # Observations sent before the reset and not yet taken in would otherwise come after
+        # the first one of the new episode; a lockstep bridge sends nothing new meanwhile.
+        self.spin_for(SETTLE_S)
         return future.result()
 
     def fresh_diagnostics(self, timeout=5.0):

@@ -53,7 +53,7 @@ def assert_state(joints, env):
 
 
 def current_episode(client):
-    return [e for e in client.events if e['event'] == 'start'][-1]['episode']
+    return max(e['episode'] for e in client.events if e['event'] == 'start')  # late ones too
 
 
 def test_reset_ends_the_episode_and_publishes_the_first_observation(bridge):
