@@ -32,8 +32,3 @@ def domain_id(module, index=0):
             break
         first += width
     return os.getpid() % RUN_OFFSETS * RUN_STRIDE + first + index
-
-
-def ros_env(module):
-    """Return the environment of ``module``'s nodes: its domain, discovery on this host only."""
-    return {'ROS_DOMAIN_ID': str(domain_id(module)), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
