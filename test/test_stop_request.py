@@ -5,10 +5,12 @@ The signal is sent by the process to itself from inside a learner update, so the
 arrives in is exact (a timer would race the loop's start-up, before the handlers exist).
 """
 
+import csv
 import json
 import os
 import signal
 
+from csil_ros.core import bc, updates
 from csil_ros.core.learning import Learner
 from csil_ros.core.stop_request import RunStopped, StopRequest
 from csil_ros.reference import loop
@@ -65,6 +67,61 @@ def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatc
     metrics = json.loads((run_dir / 'metrics.json').read_text())
     assert metrics['env_steps'] == 300 and metrics['updates'] == 201  # no step lost or redone
     assert [row['env_steps'] for row in metrics['evaluations']] == [150, 300]
+
+
+def signal_in_call(monkeypatch, module, name: str, number: int, signum=signal.SIGTERM):
+    """Make module.name send signum to this process at its call `number` (1-based)."""
+    function, count = getattr(module, name), []
+
+    def counted(*args, **kwargs):
+        count.append(1)
+        if len(count) == number:
+            os.kill(os.getpid(), signum)
+        return function(*args, **kwargs)
+    monkeypatch.setattr(module, name, counted)
+
+
+def pretrain_rows(run_dir):
+    with open(run_dir / 'pretrain.csv') as handle:
+        return [(row['phase'], row['step']) for row in csv.DictReader(handle)]
+
+
+def test_a_stop_in_critic_pretraining_keeps_bc_and_the_rerun_ends_as_if_never_stopped(
+        tmp_path, monkeypatch, capsys):
+    config = _config(tmp_path)  # BC 30 steps, critic pretraining 10, both logged at 0 and end
+    never_stopped = tmp_path / 'never_stopped'
+    assert loop.main(['--config', config, '--run-dir', str(never_stopped)] + TINY) == 0
+    run_dir = tmp_path / 'run'
+    args = ['--config', config, '--run-dir', str(run_dir)] + TINY
+    signal_in_call(monkeypatch, updates, 'critic_pretrain_step', 3)  # seen at the step-9 log
+    capsys.readouterr()
+    assert loop.main(args) == 143
+    err = capsys.readouterr().err
+    assert 'stopped by SIGTERM in critic pretraining' in err and 'restarts' in err
+    assert pretrain_rows(run_dir) == [('bc', '0'), ('bc', '29'), ('critic_pretrain', '0'),
+                                      ('critic_pretrain', '9')]
+    monkeypatch.undo()
+    train_bc, calls = bc.train_bc, []
+    monkeypatch.setattr(bc, 'train_bc', lambda *a, **k: calls.append(1) or train_bc(*a, **k))
+    assert loop.main(args) == 0
+    assert 'at critic pretraining (BC kept)' in capsys.readouterr().out
+    assert calls == []  # BC was not trained again
+    assert pretrain_rows(run_dir) == pretrain_rows(never_stopped)  # the stopped phase's dropped
+    resumed, reference = (json.loads((d / 'metrics.json').read_text())
+                          for d in (run_dir, never_stopped))
+    assert resumed['bc'] == reference['bc']
+    for row in resumed['evaluations'] + reference['evaluations']:
+        del row['wall_s']
+    assert resumed['evaluations'] == reference['evaluations']
+
+
+def test_a_stop_in_bc_says_nothing_was_kept(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / 'run'
+    signal_in_call(monkeypatch, bc, 'train_bc', 1)  # seen at BC's first log, step 0
+    assert loop.main(['--config', _config(tmp_path), '--run-dir', str(run_dir)] + TINY) == 143
+    assert 'stopped by SIGTERM in BC, the first phase: nothing to keep' in (
+        capsys.readouterr().err)
+    assert not (run_dir / 'checkpoint.pt').exists()
 
 
 def test_expert_training_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):

@@ -15,12 +15,21 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class RunStopped(Exception):
-    """A run stopped on request after writing its checkpoint; the same command resumes it."""
+    """A run stopped on request, what it finished checkpointed; the same command resumes it."""
 
-    def __init__(self, signum: int, env_steps: int, budget: int, checkpoint_dir):
-        super().__init__(f'stopped by {signal.Signals(signum).name} at step {env_steps} of '
-                         f'{budget}; checkpoint written to {checkpoint_dir}: the same command '
-                         'resumes from here')
+    def __init__(self, signum: int, env_steps: int, budget: int, checkpoint_dir,
+                 phase: str = ''):
+        name = signal.Signals(signum).name
+        if not phase:
+            text = (f'stopped by {name} at step {env_steps} of {budget}; checkpoint written to '
+                    f'{checkpoint_dir}: the same command resumes from here')
+        elif phase == 'BC':
+            text = (f'stopped by {name} in BC, the first phase: nothing to keep, the same '
+                    'command starts over')
+        else:
+            text = (f'stopped by {name} in {phase}; the phases before it are checkpointed in '
+                    f'{checkpoint_dir}: the same command restarts {phase}')
+        super().__init__(text)
         self.signum = signum
 
     @property

@@ -121,6 +121,7 @@ class ReferenceRun:
         self.chunks = ChunkAssembler(chunk, obs_dim, action_dim, config.learner.finetune.discount)
         self.actions = ActionQueue(action_dim)  # the running chunk of the collecting policy
         self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
+        self.next_phase = 'bc'  # then 'critic_pretrain' (coherent methods), then 'online'
 
     def _explore(self, obs):
         scale = self.config.exploration_scale
@@ -137,21 +138,53 @@ class ReferenceRun:
                         self.config.eval_episodes, EVAL_SEED_OFFSET + self.config.seed * 1000)
 
     def pretrain(self):
-        """Phase 1 (or a given policy), BC evaluation, then Phase 2 for coherent methods."""
-        log = results.PretrainLog(self.run_dir / 'pretrain.csv')
+        """
+        Phase 1 (or a given policy), BC evaluation, then Phase 2 for coherent methods.
+
+        Each finished phase is checkpointed: a SIGINT/SIGTERM (seen when the phase logs, every
+        500 steps) or a crash in critic pretraining keeps BC, and the rerun starts Phase 2.
+        """
+        if self.next_phase == 'online':
+            return
+        log = results.PretrainLog(self.run_dir / 'pretrain.csv',
+                                  keep_phases=('bc',) if self.next_phase != 'bc' else ())
+        with StopRequest() as stop:
+            try:
+                if self.next_phase == 'bc':
+                    self._pretrain_policy(log.writer('bc'), stop)
+                if self.next_phase == 'critic_pretrain':
+                    self.learner.pretrain_critic(
+                        progress=self.progress,
+                        on_metrics=self._stoppable(log.writer('critic_pretrain'), stop))
+                    self.next_phase = 'online'
+                    self.save_checkpoint()
+            except _PhaseStopped as stopped:
+                raise RunStopped(stop.signum, self.env_steps, self.config.env_steps,
+                                 self.run_dir, phase=stopped.phase) from None
+            finally:
+                log.close()
+
+    def _pretrain_policy(self, on_metrics, stop):
         if self.config.policy:
             self.learner.load_policy(Path(self.config.policy).read_bytes())
         elif self.config.method != 'sac':
-            self.learner.pretrain_policy(progress=self.progress, on_metrics=log.writer('bc'))
+            self.learner.pretrain_policy(progress=self.progress,
+                                         on_metrics=self._stoppable(on_metrics, stop, 'BC'))
         self.bc_level = self._evaluate()
         self._log(f'BC policy: {self._score(self.bc_level)}')
         self._write_progress()
         if self.config.method != 'bc':
             self.learner.start_finetuning()
-            if self.learner.coherent:
-                self.learner.pretrain_critic(progress=self.progress,
-                                             on_metrics=log.writer('critic_pretrain'))
-        log.close()
+        self.next_phase = 'critic_pretrain' if self.learner.coherent else 'online'
+        self.save_checkpoint()
+
+    @staticmethod
+    def _stoppable(on_metrics, stop, phase='critic pretraining'):
+        def write(step, metrics):
+            on_metrics(step, metrics)
+            if stop:
+                raise _PhaseStopped(phase)
+        return write
 
     def _score(self, evaluation):
         if self.success_task:
@@ -229,7 +262,8 @@ class ReferenceRun:
         state = {'learner': self.learner.state_dict(include_replay=True),
                  'loop': {'env_steps': self.env_steps, 'wall_offset': self.wall_offset,
                           'history': json.dumps(self.history),
-                          'bc_level': json.dumps(self.bc_level)}}
+                          'bc_level': json.dumps(self.bc_level),
+                          'next_phase': self.next_phase}}
         save_checkpoint(self.run_dir / 'checkpoint.pt', state)
 
     def restore(self, state):
@@ -239,6 +273,8 @@ class ReferenceRun:
         self.env_steps, self.wall_offset = int(loop['env_steps']), float(loop['wall_offset'])
         self.history = json.loads(loop['history'])
         self.bc_level = json.loads(loop['bc_level'])
+        # Checkpoints from before phase checkpoints were written only after pretraining.
+        self.next_phase = loop.get('next_phase', 'online')
         self._write_progress()  # a run started before progress.json existed gets one here
 
     def finish(self) -> dict:
@@ -265,6 +301,14 @@ class ReferenceRun:
         return summary
 
 
+class _PhaseStopped(Exception):
+    """A stop request seen inside a pretraining phase; run() turns it into RunStopped."""
+
+    def __init__(self, phase: str):
+        super().__init__(phase)
+        self.phase = phase
+
+
 def _jsonable(config: ReferenceConfig) -> dict:
     values = asdict(config)
     return json.loads(json.dumps(values, default=list))
@@ -280,10 +324,10 @@ def run(config: ReferenceConfig, run_dir: Path, resume: bool = True,
     checkpoint = run_dir / 'checkpoint.pt'
     if resume and checkpoint.exists():
         experiment.restore(load_checkpoint(checkpoint))
-        experiment._log(f'resumed {run_dir} at step {experiment.env_steps}')
-    else:
-        experiment.pretrain()
-        experiment.save_checkpoint()
+        where = (f'step {experiment.env_steps}' if experiment.next_phase == 'online' else
+                 'critic pretraining (BC kept)')
+        experiment._log(f'resumed {run_dir} at {where}')
+    experiment.pretrain()
     if config.method != 'bc':
         experiment.train()
         experiment.save_checkpoint()

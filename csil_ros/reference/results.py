@@ -17,9 +17,17 @@ CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_return_mean', 'eval_return
 class PretrainLog:
     """pretrain.csv: phase, step and the loss metrics of Phases 1 and 2 as they are logged."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, keep_phases=()):
+        # A run resumed after a checkpointed phase keeps that phase's rows and drops those of
+        # the phase it was stopped in, which starts over.
+        kept = []
+        if keep_phases and path.is_file():
+            with open(path, newline='') as handle:
+                kept = [row for row in csv.DictReader(handle) if row['phase'] in keep_phases]
         self._handle = open(path, 'w', newline='')
         self._writer = None
+        for row in kept:
+            self.writer(row['phase'])(row['step'], row)
 
     def writer(self, phase: str):
         """Return an on_metrics(step, metrics) callback that appends rows for phase."""
