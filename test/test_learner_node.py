@@ -352,6 +352,39 @@ def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path)
     assert not stand_in.weights
 
 
+def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_skips_it(stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    learner = LearnerProcess(run_dir, critic_pretrain={'steps': 10**7, 'batch_size': 32})
+    try:
+        assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'critic_pretrain', 60.0), \
+            learner.output()
+        _stopped_cleanly(learner, signal.SIGINT, within=15.0)
+    finally:
+        learner.stop()
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    assert state['node']['next_phase'] == 'critic_pretrain'
+    assert state['learner']['counters']['bc_steps'] == 50
+    assert state['learner']['counters']['critic_pretrain_steps'] == 0
+    rows = MIN_ONLINE + 30
+    allowed = RateLimiter(1.0, MIN_ONLINE).allowed_updates(rows)
+    stand_in.add(stream_rows(1, rows))
+    stand_in.status.clear()
+    learner = LearnerProcess(run_dir)
+    try:
+        assert stand_in.spin_until(lambda: stand_in.latest('updates') == allowed, 60.0), \
+            learner.output()
+        assert 'bc' not in {s['phase'] for s in stand_in.status}
+        _stopped_cleanly(learner)
+    finally:
+        learner.stop()
+    assert 'BC kept, critic pretraining restarts' in learner.output()
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    assert state['node']['next_phase'] == 'online'
+    counters = state['learner']['counters']
+    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (50, 50)
+    assert counters['updates'] == allowed
+
+
 def test_pretrained_policy_is_version_1_and_a_wrong_one_exits_1(stand_in, tmp_path):
     values = {name: entry[0] for name, entry in PARAMETERS.items()}
     values.update({'policy.hidden_sizes': [32, 32], 'policy.num_features': 32, 'method': 'bc'})

@@ -4,13 +4,15 @@ The learner node's worker thread: every torch computation of the learner happens
 The node's executor keeps serving callbacks (stream rows, requests, status) while this thread
 runs the phases of csil_ros.core.learning.Learner:
 
-    BC (or the pretrained policy) -> weights version 1 -> critic pretraining -> checkpoint
+    BC (or the pretrained policy) -> weights version 1 -> checkpoint -> critic pretraining
+    -> checkpoint
     -> updates paced by the rate limiter, weights every N updates or S seconds, checkpoints
 
 Version 1 goes out before critic pretraining so that the robots collect the warm-up with the
-BC policy meanwhile. A resumed run skips both pretraining phases, loads the checkpoint, and
-publishes a version above any it published before (the checkpoint's and policy.safetensors',
-which is rewritten at every publication). It waits with its updates until the replay stream
+BC policy meanwhile. A run stopped or killed in critic pretraining keeps BC and restarts only
+that phase. A resumed run skips the finished phases, loads the checkpoint, and publishes a
+version above any it published before (the checkpoint's and policy.safetensors', which is
+rewritten at every publication). It waits with its updates until the replay stream
 has refilled the online replay up to the checkpoint's replay_seq: the online replay is not in
 the checkpoint, the replay node holds it durably.
 
@@ -93,7 +95,7 @@ class LearnerWorker(threading.Thread):
         self.buffer_size = 0
         self.error = None
         self.learner = self.writer = None
-        self._pretrained = False  # a checkpoint would now skip both pretraining phases
+        self._pretrained = False  # whether a stop writes the final checkpoint (not mid-phase)
         self._published = (time.monotonic(), -1)  # time, update count of the last weights
         self._rate = (time.monotonic(), limiter.updates)
 
@@ -166,13 +168,19 @@ class LearnerWorker(threading.Thread):
             learner.start_finetuning()
         self._publish_weights()
         if learner.coherent:
-            self.phase = 'critic_pretrain'
-            learner.pretrain_critic(progress=False, log_every=every,
-                                    on_metrics=self._phase_metrics('critic_pretrain'))
-            self.logger.info(f'critic pretraining done '
-                             f'({learner.counters["critic_pretrain_steps"]} steps)')
+            # BC kept: a stop or crash in critic pretraining restarts only that phase.
+            self._checkpoint(next_phase='critic_pretrain')
+            self._pretrain_critic()
         self._pretrained = True
         self._checkpoint()
+
+    def _pretrain_critic(self):
+        learner = self.learner
+        self.phase = 'critic_pretrain'
+        learner.pretrain_critic(progress=False, log_every=self.settings.metrics_every,
+                                on_metrics=self._phase_metrics('critic_pretrain'))
+        self.logger.info(f'critic pretraining done '
+                         f'({learner.counters["critic_pretrain_steps"]} steps)')
 
     def _resume(self):
         node = self.resume['node']
@@ -184,11 +192,18 @@ class LearnerWorker(threading.Thread):
             raise ValueError(f'the checkpoint is for action chunks of {node.get("chunk", 1)}, '
                              f'the config has policy.chunk {self.chunk}')
         self.learner.load_state_dict(self.resume['learner'])
-        self._pretrained = True
+        # Checkpoints from before phase checkpoints were written only after pretraining.
+        next_phase = node.get('next_phase', 'online')
         self.logger.info(f'resumed at update {self.learner.counters["updates"]}, '
                          f'replay_seq {node["replay_seq"]}, weights version '
-                         f'{self.weights_version}')
+                         f'{self.weights_version}'
+                         + (', BC kept, critic pretraining restarts'
+                            if next_phase == 'critic_pretrain' else ''))
         self._publish_weights()
+        if next_phase == 'critic_pretrain':
+            self._pretrain_critic()
+            self._checkpoint()
+        self._pretrained = True
 
     def _train(self):
         self.phase = 'waiting_for_data' if self.config.method != 'bc' else 'done'
@@ -287,10 +302,10 @@ class LearnerWorker(threading.Thread):
         self.writer.add_scalar('learner/weights_version', self.weights_version,
                                self.learner.counters['updates'])
 
-    def _checkpoint(self):
+    def _checkpoint(self, next_phase='online'):
         counts = self.tracker.snapshot()
         node = {'weights_version': self.weights_version, 'method': self.config.method,
                 'obs_dim': self.obs_dim, 'action_dim': self.action_dim, 'chunk': self.chunk,
-                **counts}
+                'next_phase': next_phase, **counts}
         save_checkpoint(self.settings.paths['checkpoint'],
                         {'learner': self.learner.state_dict(), 'node': node})
