@@ -340,27 +340,26 @@ def test_with_the_real_replay_node(tmp_path):
     assert replay_code == 0, replay.output()
 
 
-def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):
-    learner = LearnerProcess(tmp_path / 'run', bc={'steps': 10**7, 'batch_size': 32})
+def _sigint_in_phase(stand_in, run_dir, phase):
+    """Start a learner whose `phase` (bc or critic_pretrain) never ends; SIGINT it there."""
+    learner = LearnerProcess(run_dir, **{phase: {'steps': 10**7, 'batch_size': 32}})
     try:
-        assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'bc', 60.0), \
+        assert stand_in.spin_until(lambda: stand_in.latest('phase') == phase, 60.0), \
             learner.output()
         _stopped_cleanly(learner, signal.SIGINT, within=15.0)
     finally:
         learner.stop()
+
+
+def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):
+    _sigint_in_phase(stand_in, tmp_path / 'run', 'bc')
     assert not (tmp_path / 'run' / 'checkpoint.pt').exists()
     assert not stand_in.weights
 
 
 def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_skips_it(stand_in, tmp_path):
     run_dir = tmp_path / 'run'
-    learner = LearnerProcess(run_dir, critic_pretrain={'steps': 10**7, 'batch_size': 32})
-    try:
-        assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'critic_pretrain', 60.0), \
-            learner.output()
-        _stopped_cleanly(learner, signal.SIGINT, within=15.0)
-    finally:
-        learner.stop()
+    _sigint_in_phase(stand_in, run_dir, 'critic_pretrain')
     state = load_checkpoint(run_dir / 'checkpoint.pt')
     assert state['node']['next_phase'] == 'critic_pretrain'
     assert state['learner']['counters']['bc_steps'] == 50
