@@ -74,12 +74,33 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
     assert cell['wall_s_per_100k_env_steps'] == pytest.approx(np.median(walls)) and walls[0] > 0
     assert (tmp_path / 'push_d10.png').stat().st_size > 10_000
     assert not (tmp_path / 'push_by_demos.png').exists()  # one demonstration count
-    header, _, row = (tmp_path / 'results.md').read_text().splitlines()
+    made_with, _, header, _, row = (tmp_path / 'results.md').read_text().splitlines()
+    assert made_with == 'Made with ' + ' '.join(  # sorted, as settings.json records them
+        f'--set {o}' for o in sorted(TINY[1::2]))
     assert header.startswith('| task | demos | method | seeds | BC | final median (IQR)')
     assert row.startswith(f'| push | 10 | csil | 2 | {cell["bc_median"]:.2f} | '
                           f'{cell["final_median"]:.2f} (')
     assert main(args) == 0
     assert 'running' not in capsys.readouterr().out
+
+
+def test_a_folder_keeps_the_overrides_of_its_runs_and_refuses_others(tmp_path, capsys):
+    """Results made with --set are never mixed with, or read as, another setting's."""
+    _finished_run(tmp_path / 'push' / 'd10' / 'csil' / 's0', 'hetstat', (0.5, 0.4))
+    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+            '--results', str(tmp_path), '--json']
+    variant = ['--set', 'learner.finetune.beta=0.1', '--set', 'learner.critic.num_critics=2',
+               '--set', f'experiment.domain_id={domain_id("sample_efficiency")}']
+    assert main(args + variant) == 0
+    recorded = ['learner.critic.num_critics=2', 'learner.finetune.beta=0.1']  # not experiment.*
+    assert json.loads((tmp_path / 'settings.json').read_text())['overrides'] == recorded
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['overrides'] == recorded
+    assert main(args) == 2  # the defaults asked of the variant's folder
+    assert 'holds runs made with --set' in capsys.readouterr().err
+    assert main(args + ['--no-run']) == 0  # reading it is fine, and names the variant
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['overrides'] == recorded
+    assert (tmp_path / 'results.md').read_text().startswith(
+        'Made with --set learner.critic.num_critics=2 --set learner.finetune.beta=0.1\n')
 
 
 def test_no_run_aggregates_unfinished_runs_from_their_progress(tmp_path, capsys):

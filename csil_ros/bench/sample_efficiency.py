@@ -12,6 +12,12 @@ will; results go to one folder:
     <results>/results.md                         the table of final scores per task and demos
     <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
     <results>/<task>_by_demos.png                final scores by demonstration count (2 or more)
+    <results>/settings.json                      the --set overrides every run here was made with
+
+A folder holds runs of one setting: its first run records the overrides that change what a run
+learns (all but the runner's own `experiment.*` and `learner.policy.kind`, which names the
+run's folder instead), a run with others is refused, and the figures, results.md and the
+aggregate name them, so a variant's results are never read as the defaults'.
 
 `--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
@@ -61,6 +67,39 @@ import yaml
 
 METHODS = ('csil', 'sqil', 'csil_mlp', 'csil_no_refine')
 DIVERGED = 'diverged.json'  # a run folder's marker: its learner diverged (record_divergence)
+SETTINGS = 'settings.json'  # a results folder's overrides (record_settings)
+
+
+class SettingsMismatch(ValueError):
+    """A run asked into a results folder made with other overrides."""
+
+
+def learning_overrides(overrides) -> list:
+    """Return the overrides that change what a run learns, sorted, as 'section.name=value'."""
+    return sorted({f'{section}.{name}=' + (value if isinstance(value, str) else json.dumps(value))
+                   for section, name, value in overrides
+                   if section != 'experiment' and (section, name) != ('learner', 'policy.kind')})
+
+
+def record_settings(results: Path, overrides: list, no_run: bool) -> list:
+    """
+    Return the overrides of the folder's runs: recorded at its first run, checked at later ones.
+
+    With --no-run (nothing runs) the recorded ones are returned whatever was asked; a folder
+    from before settings.json existed counts as made with the overrides asked.
+    """
+    path = results / SETTINGS
+    if path.is_file():
+        recorded = json.loads(path.read_text())['overrides']
+        if recorded != overrides and not no_run:
+            raise SettingsMismatch(
+                f'{results} holds runs made with --set {recorded or "(none)"}, this command '
+                f'asks for {overrides or "(none)"}: give another --results folder')
+        return recorded
+    if not no_run:
+        results.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({'overrides': overrides}, indent=1) + '\n')
+    return overrides
 
 
 def normaliser(task: str):
@@ -239,10 +278,11 @@ def cell_summary(curves: dict) -> dict:
             'final_q75': float(q75[-1]), 'highest_q25': float(q25.max())}
 
 
-def results_table(cells: list, diverged: list = ()) -> str:
+def results_table(cells: list, diverged: list = (), overrides: list = ()) -> str:
     """Return the cells as a Markdown table of final scores, then the runs that diverged."""
-    lines = ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
-             'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
+    lines = ['Made with ' + ' '.join(f'--set {o}' for o in overrides), ''] if overrides else []
+    lines += ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
+              'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
     for cell in cells:
         unfinished = cell['unfinished_seeds']
         seeds = f'{len(cell["seeds"])}' + (f' ({len(unfinished)} unfinished)' if unfinished
@@ -278,7 +318,9 @@ def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
     runner = run_ros if args.transport == 'ros' else run_reference
-    aggregate = {'transport': args.transport, 'cells': [], 'diverged': []}
+    settings = record_settings(results, learning_overrides(args.overrides), args.no_run)
+    aggregate = {'transport': args.transport, 'overrides': settings, 'cells': [],
+                 'diverged': []}
     for task in args.tasks:
         score = normaliser(task)
         learner = experiment_sections(task, args.overrides)['learner']
@@ -328,10 +370,10 @@ def run_grid(args) -> dict:
                          if known else '')
                       + (f', seeds {unfinished} unfinished' if unfinished else ''), flush=True)
             if cells:
-                plot_cell(results / f'{task}_d{demos}.png', task, demos, cells)
+                plot_cell(results / f'{task}_d{demos}.png', task, demos, cells, settings)
         mine = [cell for cell in aggregate['cells'] if cell['task'] == task]
         if len({cell['demos'] for cell in mine}) > 1:
-            plot_by_demos(results / f'{task}_by_demos.png', task, mine)
+            plot_by_demos(results / f'{task}_by_demos.png', task, mine, settings)
     return aggregate
 
 
@@ -367,11 +409,14 @@ def main(argv=None) -> int:
     except RunStopped as stopped:
         print(f'csil-ros bench sample-efficiency: {stopped}', file=sys.stderr)
         return stopped.exit_code
+    except SettingsMismatch as mismatch:
+        print(f'csil-ros bench sample-efficiency: {mismatch}', file=sys.stderr)
+        return 2
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
     (results / 'aggregate.json').write_text(json.dumps(aggregate, indent=1))
-    (results / 'results.md').write_text(results_table(aggregate['cells'],
-                                                      aggregate['diverged']))
+    (results / 'results.md').write_text(results_table(
+        aggregate['cells'], aggregate['diverged'], aggregate['overrides']))
     if args.json:
         print(json.dumps(aggregate))
     return 0

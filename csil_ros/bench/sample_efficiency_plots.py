@@ -2,6 +2,7 @@
 
 from collections import defaultdict
 from pathlib import Path
+import textwrap
 
 import matplotlib
 
@@ -9,11 +10,13 @@ matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def _save(fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> None:
+def _save(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
     """Label, grid and legend ``ax``, write ``fig`` to ``path`` (its folder made) and close it."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    if overrides:  # a variant's figure says so, below the title
+        title += '\n' + textwrap.fill('with ' + ', '.join(overrides), 90)
+    ax.set_title(title, fontsize=10 if overrides else None)
     ax.grid(alpha=0.3)
     ax.legend(loc='best', fontsize=8)
     fig.tight_layout()
@@ -22,7 +25,7 @@ def _save(fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> None:
     plt.close(fig)
 
 
-def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
+def plot_cell(path: Path, task: str, demos: int, cells: dict, overrides=()) -> None:
     """
     Median and quartile band per label against env steps, BC's median level dashed.
 
@@ -46,10 +49,10 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict) -> None:
         ax.axhline(level, color='black', linestyle=style, label=f'{name} ({level:.2f})')
     _save(fig, ax, path, 'environment steps',
           'success rate' if task == 'push' else 'normalised return',
-          f'{task}, {demos} demonstrations: median and quartiles over seeds')
+          f'{task}, {demos} demonstrations: median and quartiles over seeds', overrides)
 
 
-def plot_by_demos(path: Path, task: str, cells: list) -> None:
+def plot_by_demos(path: Path, task: str, cells: list, overrides=()) -> None:
     """
     Plot final median and quartiles per label against demonstrations, BC's median dashed.
 
@@ -83,4 +86,4 @@ def plot_by_demos(path: Path, task: str, cells: list) -> None:
                    for demos in counts])
     _save(fig, ax, path, 'demonstrations (and collected steps at the final evaluation)',
           'final success rate' if task == 'push' else 'final normalised return',
-          f'{task}: final score, median and quartiles over seeds')
+          f'{task}: final score, median and quartiles over seeds', overrides)
