@@ -19,16 +19,21 @@ from sim_bridge import expert_training
 from test_reference_loop import _config, TINY
 
 
-def signal_at_update(monkeypatch, number: int, signum=signal.SIGTERM):
-    """Make the learner send signum to this process during its update `number` (1-based)."""
-    update, count = Learner.update, []
+def signal_in_call(monkeypatch, owner, name: str, number: int, signum=signal.SIGTERM):
+    """Make owner.name (a module's function or a class's method) send signum at call `number`."""
+    function, count = getattr(owner, name), []
 
-    def counted(self, *args, **kwargs):
+    def counted(*args, **kwargs):
         count.append(1)
         if len(count) == number:
             os.kill(os.getpid(), signum)
-        return update(self, *args, **kwargs)
-    monkeypatch.setattr(Learner, 'update', counted)
+        return function(*args, **kwargs)
+    monkeypatch.setattr(owner, name, counted)
+
+
+def signal_at_update(monkeypatch, number: int, signum=signal.SIGTERM):
+    """Make the learner send signum to this process during its update `number` (1-based)."""
+    signal_in_call(monkeypatch, Learner, 'update', number, signum)
 
 
 def test_first_signal_sets_the_flag_and_the_second_acts_as_before():
@@ -67,18 +72,6 @@ def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatc
     metrics = json.loads((run_dir / 'metrics.json').read_text())
     assert metrics['env_steps'] == 300 and metrics['updates'] == 201  # no step lost or redone
     assert [row['env_steps'] for row in metrics['evaluations']] == [150, 300]
-
-
-def signal_in_call(monkeypatch, module, name: str, number: int, signum=signal.SIGTERM):
-    """Make module.name send signum to this process at its call `number` (1-based)."""
-    function, count = getattr(module, name), []
-
-    def counted(*args, **kwargs):
-        count.append(1)
-        if len(count) == number:
-            os.kill(os.getpid(), signum)
-        return function(*args, **kwargs)
-    monkeypatch.setattr(module, name, counted)
 
 
 def pretrain_rows(run_dir):

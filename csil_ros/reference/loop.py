@@ -158,9 +158,6 @@ class ReferenceRun:
                         on_metrics=self._stoppable(log.writer('critic_pretrain'), stop))
                     self.next_phase = 'online'
                     self.save_checkpoint()
-            except _PhaseStopped as stopped:
-                raise RunStopped(stop.signum, self.env_steps, self.config.env_steps,
-                                 self.run_dir, phase=stopped.phase) from None
             finally:
                 log.close()
 
@@ -178,12 +175,12 @@ class ReferenceRun:
         self.next_phase = 'critic_pretrain' if self.learner.coherent else 'online'
         self.save_checkpoint()
 
-    @staticmethod
-    def _stoppable(on_metrics, stop, phase='critic pretraining'):
+    def _stoppable(self, on_metrics, stop, phase='critic pretraining'):
         def write(step, metrics):
             on_metrics(step, metrics)
             if stop:
-                raise _PhaseStopped(phase)
+                raise RunStopped(stop.signum, self.env_steps, self.config.env_steps,
+                                 self.run_dir, phase=phase)
         return write
 
     def _score(self, evaluation):
@@ -299,14 +296,6 @@ class ReferenceRun:
         (self.run_dir / 'policy.safetensors').write_bytes(
             self.learner.export_policy(self.learner.counters['updates']))
         return summary
-
-
-class _PhaseStopped(Exception):
-    """A stop request seen inside a pretraining phase; run() turns it into RunStopped."""
-
-    def __init__(self, phase: str):
-        super().__init__(phase)
-        self.phase = phase
 
 
 def _jsonable(config: ReferenceConfig) -> dict:
