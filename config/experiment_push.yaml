@@ -228,6 +228,10 @@ learner:
       beta: 0.01
       # Adam learning rate of the actor, per update. Range 0.0 .. 1.0. Default: 0.0003. Read-only.
       actor_learning_rate: 0.0003
+      # deviation from the reference (0 = reference: none): updates over which the actor learning
+      # rate ramps linearly up to actor_learning_rate, updates. Range 0 .. 2147483647. Default: 0.
+      # Read-only.
+      actor_warmup_updates: 0
       # Adam learning rate of the critic, per update. Range 0.0 .. 1.0. Default: 0.0003. Read-only.
       critic_learning_rate: 0.0003
       # SGD learning rate of the reward model refinement, per update. Range 0.0 .. 1.0. Default:

@@ -5,7 +5,7 @@ from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready
 from csil_ros.core.checkpoint import load_checkpoint, replace_file, save_checkpoint
 from csil_ros.core.config import (learner_config_from_dict, LearnerConfig, METHODS,
                                   MLP_REWARD_GRAD_CLIP)
-from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.core.learning import Learner, metrics_to_floats, warmup_learning_rate
 from csil_ros.core.replay import DemonstrationReplay
 import numpy as np
 import pytest
@@ -103,6 +103,43 @@ def test_reward_grad_clip_bounds_each_refinement_step():
     used = torch.cat([p.grad.flatten() for p in learner.nets.reward_model.parameters()])
     assert 0.0 < used.norm().item() <= 1e-3 * (1.0 + 1e-5)
     assert 'reward_grad_norm' not in ready_learner('csil').update()  # default 0: the reference
+
+
+def test_actor_warmup_shrinks_adams_first_steps_and_a_resumed_learner_continues_the_ramp(
+        tmp_path):
+    # Adam's first step moves every actor parameter by the whole rate along the gradient's
+    # sign; finetune.actor_warmup_updates = N makes it 1/N of that, the full rate from update N.
+    assert [warmup_learning_rate(1.0, k, 4) for k in range(6)] == [0.25, 0.5, 0.75, 1, 1, 1]
+    assert warmup_learning_rate(3e-4, 0, 0) == 3e-4  # 0: the reference, no warmup
+    with pytest.raises(ValueError, match='warmup_updates'):
+        warmup_learning_rate(3e-4, 0, -1)
+    rate = LearnerConfig().finetune.actor_learning_rate
+    largest_step = {}
+    for warmup in (0, 100):
+        learner = ready_learner('csil')
+        learner.config.finetune.actor_warmup_updates = warmup
+        before = [p.detach().clone() for p in learner.nets.actor.parameters()]
+        learner.update()
+        largest_step[warmup] = max(float((p - b).abs().max())
+                                   for p, b in zip(learner.nets.actor.parameters(), before))
+    # float32 parameters round a step of 3e-6 by up to ~2 %
+    assert 0.9 * rate < largest_step[0] <= rate * 1.05
+    assert 0.9 * rate / 100 < largest_step[100] <= rate / 100 * 1.05
+
+    config = small_config('csil')
+    config.finetune.actor_warmup_updates = 10
+    learner = ready_learner('csil')
+    learner.config = config
+    _losses(learner, 3)
+    save_checkpoint(tmp_path / 'ckpt.pt', learner.state_dict(include_replay=True))
+    expected = _losses(learner, 2)
+    resumed = Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+    resumed.load_state_dict(load_checkpoint(tmp_path / 'ckpt.pt'))
+    assert _losses(resumed, 2) == expected  # updates 4 and 5 at 4/10 and 5/10 of the rate
+    assert resumed.opts.actor.param_groups[0]['lr'] == pytest.approx(rate * 5 / 10)
+    config.finetune.actor_warmup_updates = -1
+    with pytest.raises(ValueError, match='warmup_updates'):
+        Learner(OBS_DIM, ACTION_DIM, config, random_demos())
 
 
 def test_mlp_latent_kinds_clip_their_reward_gradient_unless_told_otherwise():

@@ -138,6 +138,12 @@ class FinetuneConfig:
     tau: float = 0.005  # Polyak rate of the target critic
     beta: float = 0.01  # KL-to-BC weight; CSIL needs beta < alpha = 1/d
     actor_learning_rate: float = 3e-4
+    # Deviation option (0 = reference: none): updates over which the actor's learning rate
+    # ramps linearly up to actor_learning_rate. Adam's first step moves every parameter by the
+    # full rate along the gradient's sign; from Hopper BC (2703) the reference's first update
+    # made all 10 evaluation episodes fall (return 30), a 1000-update ramp kept 2683
+    # (README "The first updates").
+    actor_warmup_updates: int = 0
     critic_learning_rate: float = 3e-4
     reward_learning_rate: float = 1e-3  # plain SGD on the reward model (reference)
     jacobian_penalty: float = 1.0  # weight of sqrt(mean ||dQ/da||^2) on demo pairs

@@ -29,6 +29,21 @@ import torch
 from tqdm import tqdm
 
 
+def warmup_learning_rate(learning_rate: float, update: int, warmup_updates: int) -> float:
+    """
+    Return the learning rate of update number `update` (0 first) under a linear warmup.
+
+    The rate ramps as learning_rate * (update + 1) / warmup_updates up to learning_rate;
+    warmup_updates 0 is no warmup (the reference).
+    """
+    if warmup_updates < 0 or update < 0:
+        raise ValueError(f'warmup_updates and update must be >= 0, got {warmup_updates} and '
+                         f'{update}')
+    if warmup_updates == 0:
+        return learning_rate
+    return learning_rate * min(1.0, (update + 1) / warmup_updates)
+
+
 def metrics_to_floats(metrics: dict) -> dict:
     """Convert detached metric tensors to floats (synchronises a GPU, so call it sparingly)."""
     return {k: float(v) for k, v in metrics.items()}
@@ -56,6 +71,7 @@ class Learner:
         ft = config.finetune
         if self.coherent:
             check_refinement_temperature(ft.beta, alpha)
+        warmup_learning_rate(ft.actor_learning_rate, 0, ft.actor_warmup_updates)
         # One transition is one chunk: the critic bootstraps H steps on. A chunk's coherent
         # reward is bounded by MAX_REWARD as a step's is (alpha = 1 / (H d)).
         gamma = chunk_discount(ft.discount, self.chunk)
@@ -174,6 +190,12 @@ class Learner:
         demo = None
         if self.demo_replay is not None and self.config.method != 'sac':
             demo = self.demo_replay.sample(rc.demo_batch_size, self.index_generator)
+        ft = self.config.finetune
+        # From the update count, so a resumed learner continues the ramp where it stopped.
+        actor_rate = warmup_learning_rate(ft.actor_learning_rate, self.counters['updates'],
+                                          ft.actor_warmup_updates)
+        for group in self.opts.actor.param_groups:
+            group['lr'] = actor_rate
         metrics = updates.finetune_step(self.nets, self.opts, demo, online, self.settings,
                                         self.generator)
         self.counters['updates'] += 1

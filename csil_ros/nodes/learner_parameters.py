@@ -76,6 +76,10 @@ FIELD_DOCS = {
     'finetune.beta': ('weight of the KL to the BC policy, unitless; CSIL needs beta < 1 / '
                       'action_dim', (0.0, 100.0)),
     'finetune.actor_learning_rate': ('Adam learning rate of the actor, per update', UNIT_RATE),
+    'finetune.actor_warmup_updates': ('deviation from the reference (0 = reference: none): '
+                                      'updates over which the actor learning rate ramps '
+                                      'linearly up to actor_learning_rate, updates',
+                                      (0, INT_MAX)),
     'finetune.critic_learning_rate': ('Adam learning rate of the critic, per update',
                                       UNIT_RATE),
     'finetune.reward_learning_rate': ('SGD learning rate of the reward model refinement, per '
