@@ -25,6 +25,8 @@ BENCHMARKS = {
                  'online env steps/s of the ROS experiment (lockstep) vs the reference loop'),
     'sample-efficiency': ('csil_ros.bench.sample_efficiency',
                           'methods x tasks x demos x seeds through the node suite, resumable'),
+    'first-updates': ('csil_ros.bench.first_updates',
+                      'what the first online updates do to a BC policy, per actor warmup'),
     'figure2': ('csil_ros.bench.figure2',
                 'seed Figure 2: samples of each policy class after BC on 1-D toy data, PNG'),
 }

@@ -171,6 +171,19 @@ def run_ros(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
 
 def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
     """Run one cell in the single-process reference loop, from the same parameter file."""
+    config = reference_config(task, method, demos, seed, env_steps, run_dir, overrides)
+    run(config, run_dir, resume=True, progress=False)
+    (run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
+    return load_rows(run_dir)
+
+
+def reference_config(task, method, demos, seed, env_steps, run_dir: Path,
+                     overrides=()) -> ReferenceConfig:
+    """
+    Return the reference-loop run of the task's experiment file; env_steps 0: the file's budget.
+
+    The bags are imported through the replay node's contract into run_dir once.
+    """
     sections = experiment_sections(task, overrides)
     learner = {key: value for key, value in sections['learner'].items()
                if key in ('bc', 'critic_pretrain', 'finetune', 'policy', 'critic')}
@@ -184,13 +197,10 @@ def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides
         imported, _, _ = import_demonstrations([str(data_path(b)) for b in replay['bags']],
                                                contract, progress=False)
         imported.save(demo_file)
-    config = ReferenceConfig(
+    return ReferenceConfig(
         task=task, method=method, seed=seed, demo_episodes=demos, demos=str(demo_file),
         env_steps=env_steps or policy['max_env_steps'], eval_every=policy['eval_every_steps'],
         eval_episodes=policy['eval_episodes'], learner=learner_config_from_dict(learner))
-    run(config, run_dir, resume=True, progress=False)
-    (run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
-    return load_rows(run_dir)
 
 
 def policy_kind(method: str, learner: dict) -> str:
