@@ -1,4 +1,4 @@
-"""
+r"""
 `csil-ros bench first-updates`: what the first online updates do to a BC policy that works.
 
 Adam's first step moves every actor parameter by the whole learning rate along the sign of
@@ -8,11 +8,11 @@ the first updates are run once per actor warmup (finetune.actor_warmup_updates, 
 reference), collecting one step per update as a run does, and the actor is evaluated on the
 run's fixed evaluation episodes after each count of updates:
 
-    csil-ros bench first-updates --task hopper --demos 10 --seed 0 --warmups 0 1000 \\
+    csil-ros bench first-updates --task hopper --demos 10 --seed 0 --warmups 0 1000 \
         --updates 1 3 10 30 100 300 1000 --results runs/first_updates --json
 
-Each count starts a fresh episode of collection (the loop's seeded reset), so the updates see
-what a run's would up to that. Writes <results>/<task>_d<demos>_s<seed>/first_updates.json
+Collection restarts with the loop's seeded reset at each count, so the online replay differs
+from an uninterrupted run's by a few partial episodes. Writes <results>/<task>_d<demos>_s<seed>/first_updates.json
 and first_updates.png (score against updates, one line per warmup, BC's level dashed).
 """
 
