@@ -8,6 +8,8 @@ keyed by method and kind, resumed from folders made here without training), and 
 whose learner diverges is recorded and skipped in both transports.
 """
 
+import contextlib
+import io
 import json
 import shutil
 
@@ -53,12 +55,30 @@ def test_override_parsing():
         parse_override('learner=5')
 
 
-def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
+def _tiny_args(results, *seeds):
+    return ['--transport', 'reference', '--methods', 'csil', '--seeds', *seeds,
+            '--env-steps', '400', '--results', str(results), '--json'] + TINY
+
+
+@pytest.fixture(scope='module')
+def tiny_grid(tmp_path_factory):
+    """Return (results folder, output) of two seeds of CSIL on push, run once for the module."""
+    results = tmp_path_factory.mktemp('tiny_grid')
+    output = io.StringIO()
+    with contextlib.redirect_stdout(output):
+        assert main(_tiny_args(results, '0', '1')) == 0
+    return results, output.getvalue()
+
+
+def _copy_of(tiny_grid, destination):
+    """Copy the module's grid into a test's own folder (tests write into theirs)."""
+    shutil.copytree(tiny_grid[0], destination, dirs_exist_ok=True)
+
+
+def test_tiny_grid_runs_and_resumes(tiny_grid, tmp_path, capsys):
     """Two seeds of CSIL on push; the second invocation reruns nothing."""
-    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0', '1',
-            '--env-steps', '400', '--results', str(tmp_path), '--json'] + TINY
-    assert main(args) == 0
-    first = capsys.readouterr().out
+    _copy_of(tiny_grid, tmp_path)
+    first = tiny_grid[1]
     assert first.count('running push d10 csil') == 2
     aggregate = json.loads(first.strip().splitlines()[-1])
     (cell,) = aggregate['cells']
@@ -80,7 +100,7 @@ def test_tiny_grid_runs_and_resumes(tmp_path, capsys):
     assert header.startswith('| task | demos | method | seeds | BC | final median (IQR)')
     assert row.startswith(f'| push | 10 | csil | 2 | {cell["bc_median"]:.2f} | '
                           f'{cell["final_median"]:.2f} (')
-    assert main(args) == 0
+    assert main(_tiny_args(tmp_path, '0', '1')) == 0
     assert 'running' not in capsys.readouterr().out
 
 
@@ -103,12 +123,10 @@ def test_a_folder_keeps_the_overrides_of_its_runs_and_refuses_others(tmp_path, c
         'Made with --set learner.critic.num_critics=2 --set learner.finetune.beta=0.1\n')
 
 
-def test_no_run_aggregates_unfinished_runs_from_their_progress(tmp_path, capsys):
+def test_no_run_aggregates_unfinished_runs_from_their_progress(tiny_grid, tmp_path, capsys):
     """--no-run reads an unfinished run's progress.json, lists its seed, and runs nothing."""
-    def args(*seeds):
-        return ['--transport', 'reference', '--methods', 'csil', '--seeds', *seeds,
-                '--env-steps', '400', '--results', str(tmp_path), '--json'] + TINY
-    assert main(args('0')) == 0
+    _copy_of(tiny_grid, tmp_path)
+    shutil.rmtree(tmp_path / 'push' / 'd10' / 'csil' / 's1')
     run_dir = tmp_path / 'push' / 'd10' / 'csil' / 's0'
     progress = json.loads((run_dir / 'progress.json').read_text())
     metrics = json.loads((run_dir / 'metrics.json').read_text())
@@ -116,7 +134,7 @@ def test_no_run_aggregates_unfinished_runs_from_their_progress(tmp_path, capsys)
     assert progress['env_steps_budget'] == 400
     (run_dir / 'summary.json').unlink()  # as a run stopped before its budget leaves it
     capsys.readouterr()
-    assert main(args('0', '1') + ['--no-run']) == 0
+    assert main(_tiny_args(tmp_path, '0', '1') + ['--no-run']) == 0
     out = capsys.readouterr().out
     assert 'running' not in out and 'seeds [0] unfinished' in out
     (cell,) = json.loads(out.strip().splitlines()[-1])['cells']
@@ -225,14 +243,11 @@ def test_a_diverging_learner_node_is_recorded_as_in_the_reference_loop(tmp_path,
     assert 'running' not in capsys.readouterr().out
 
 
-def test_no_run_plots_final_scores_by_demonstration_count(tmp_path, capsys):
+def test_no_run_plots_final_scores_by_demonstration_count(tiny_grid, tmp_path, capsys):
     """A task with runs at two demonstration counts gets one figure over them, and two cells."""
-    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0', '--env-steps',
-            '400', '--results', str(tmp_path), '--json'] + TINY
-    assert main(args) == 0
+    _copy_of(tiny_grid, tmp_path)
     shutil.copytree(tmp_path / 'push' / 'd10', tmp_path / 'push' / 'd1')  # as if run with 1
-    capsys.readouterr()
-    assert main(args + ['--demos', '1', '10', '--no-run']) == 0
+    assert main(_tiny_args(tmp_path, '0', '1') + ['--demos', '1', '10', '--no-run']) == 0
     cells = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['cells']
     assert [cell['demos'] for cell in cells] == [1, 10]
     assert (tmp_path / 'push_by_demos.png').stat().st_size > 10_000
