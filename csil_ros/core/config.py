@@ -140,9 +140,10 @@ class FinetuneConfig:
     actor_learning_rate: float = 3e-4
     # Deviation option (0 = reference: none): updates over which the actor's learning rate
     # ramps linearly up to actor_learning_rate. Adam's first step moves every parameter by the
-    # full rate along the gradient's sign; from Hopper BC (2703) the reference's first update
-    # made all 10 evaluation episodes fall (return 30), a 1000-update ramp kept 2683
-    # (README "The first updates").
+    # full rate along the gradient's sign: from Hopper BC (1.08) the reference scored 0.49
+    # after one update, a 1000-update ramp 1.08-1.15 over the first 100, but 0.54 at 300
+    # (`bench first-updates`, README "The first updates"): it removes the first-step knock,
+    # not the later drift.
     actor_warmup_updates: int = 0
     critic_learning_rate: float = 3e-4
     reward_learning_rate: float = 1e-3  # plain SGD on the reward model (reference)
