@@ -21,6 +21,9 @@ def test_first_updates_per_warmup_from_one_kept_start_state(tmp_path, capsys):
                    for row in result['rows'])
         assert result['lowest_score'] == min(row['score'] for row in result['rows'])
     assert 0.0 <= report['bc_score'] <= 1.0 and report['eval_episodes'] == 2
+    # Adam's first step is the whole rate per parameter; a 50-update ramp makes it 1/50.
+    no_warmup, warmup = (r['rows'][0]['parameter_distance'] for r in report['warmups'])
+    assert 0.9 / 50 < warmup / no_warmup < 1.1 / 50
     assert (cell / 'first_updates.png').stat().st_size > 10_000
     start = json.loads((cell / 'start' / 'metrics.json').read_text())
     assert start['updates'] == 0  # the start state stops before the first update
@@ -31,4 +34,6 @@ def test_first_updates_per_warmup_from_one_kept_start_state(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == report
     assert (cell / 'start' / 'pretrain.csv').stat().st_mtime_ns == bc_log
     assert main(args[:-len(TINY)] + TINY[:2]) == 2  # other overrides: another folder
+    assert 'holds runs made with --set' in capsys.readouterr().err
+    assert main(args + ['--set', 'learner.policy.kind=mlp']) == 2  # another kind's start too
     assert 'holds runs made with --set' in capsys.readouterr().err

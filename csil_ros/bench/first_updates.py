@@ -12,8 +12,10 @@ run's fixed evaluation episodes after each count of updates:
         --updates 1 3 10 30 100 300 1000 --results runs/first_updates --json
 
 Collection restarts with the loop's seeded reset at each count, so the online replay differs
-from an uninterrupted run's by a few partial episodes. Writes <results>/<task>_d<demos>_s<seed>/first_updates.json
-and first_updates.png (score against updates, one line per warmup, BC's level dashed).
+from an uninterrupted run's by a few partial episodes. Besides the score, each count records
+the actor's KL to pi_BC and its parameter distance from BC, both after its last update.
+Writes <results>/<task>_d<demos>_s<seed>/first_updates.json and first_updates.png (score
+against updates, one line per warmup, BC's level dashed).
 """
 
 import argparse
@@ -29,11 +31,37 @@ from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.stop_request import RunStopped
 from csil_ros.reference.loop import ReferenceRun, run
 import matplotlib
+import torch
 
 matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 NO_PERIODIC = 10 ** 12  # eval_every / checkpoint_every: only the evaluation at each count
+KL_BATCH = 1024  # online observations of the KL estimate
+
+
+def start_overrides(overrides) -> list:
+    """Return what a start state is made with: every override but the runner's experiment.*."""
+    kind = [f'learner.policy.kind={value}' for section, name, value in overrides
+            if (section, name) == ('learner', 'policy.kind')]
+    return sorted(learning_overrides(overrides) + kind)
+
+
+@torch.no_grad()
+def distance_from_bc(learner) -> dict:
+    """
+    Return the actor's Monte Carlo KL(pi || pi_BC), nats, and its parameter distance from BC.
+
+    The KL is estimated on KL_BATCH online observations and actions drawn by fixed generators,
+    so two warmups' actors are compared on the same states.
+    """
+    batch = learner.online_replay.sample(KL_BATCH, torch.Generator().manual_seed(0))
+    dist = learner.nets.actor(batch.observation)
+    action = dist.rsample(torch.Generator(device=learner.device).manual_seed(1))
+    kl = (dist.log_prob(action) - learner.nets.reference(batch.observation).log_prob(action))
+    distance = sum(float(((p - q) ** 2).sum()) for p, q in zip(
+        learner.nets.actor.parameters(), learner.nets.reference.parameters())) ** 0.5
+    return {'actor_kl': float(kl.mean()), 'parameter_distance': distance}
 
 
 def start_state(task: str, demos: int, seed: int, start_dir: Path, overrides=()):
@@ -65,10 +93,10 @@ def first_updates(config, start_dir: Path, warmup: int, counts: list, score) -> 
         rows.append({'updates': row['updates'], 'score': score(row),
                      'return_mean': row['eval_return_mean'],
                      'returns': row['evaluation']['returns'],
-                     'actor_kl': row['learner'].get('actor_kl')})
+                     **distance_from_bc(experiment.learner)})
         print(f'warmup {warmup}: {row["updates"]} updates: score {rows[-1]["score"]:.2f} '
-              f'(return {row["eval_return_mean"]:.0f}, KL to BC {rows[-1]["actor_kl"]:.2f})',
-              flush=True)
+              f'(return {row["eval_return_mean"]:.0f}, KL to BC {rows[-1]["actor_kl"]:.3f} '
+              f'nats, parameter distance {rows[-1]["parameter_distance"]:.3f})', flush=True)
     return {'warmup': warmup, 'rows': rows, 'lowest_score': min(r['score'] for r in rows)}
 
 
@@ -118,10 +146,12 @@ def main(argv=None) -> int:
         parser.error('--updates must be increasing counts >= 1')
     if min(args.warmups) < 0:
         parser.error('--warmups must be >= 0')
+    if any((section, name) == ('learner', 'method') for section, name, _ in args.overrides):
+        parser.error('the bench runs CSIL (its actor has a pi_BC to move from): no learner.method')
     cell = Path(args.results) / f'{args.task}_d{args.demos}_s{args.seed}'
     start_dir = cell / 'start'
     try:
-        record_settings(cell, learning_overrides(args.overrides), no_run=False)
+        record_settings(cell, start_overrides(args.overrides), no_run=False)
         config = start_state(args.task, args.demos, args.seed, start_dir, args.overrides)
         score = normaliser(args.task)
         bc = json.loads((start_dir / 'progress.json').read_text())['bc']
@@ -137,9 +167,12 @@ def main(argv=None) -> int:
     except (OSError, ValueError, SettingsMismatch) as error:
         print(f'csil-ros bench first-updates: {error}', file=sys.stderr)
         return 2
+    except FloatingPointError as error:  # a learner that diverged: nothing to compare
+        print(f'csil-ros bench first-updates: {error}', file=sys.stderr)
+        return 1
     (cell / 'first_updates.json').write_text(json.dumps(report, indent=1))
     plot(cell / 'first_updates.png', report)
-    print(f'BC {report["bc_score"]:.2f}; lowest score over the first {args.updates[-1]} updates: '
+    print(f'BC {report["bc_score"]:.2f}; lowest score at the evaluated counts: '
           + ', '.join(f'warmup {r["warmup"]} {r["lowest_score"]:.2f}' for r in report['warmups'])
           + f'\n{cell / "first_updates.png"}')
     if args.json:

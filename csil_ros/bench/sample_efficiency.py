@@ -180,7 +180,7 @@ def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides
 def reference_config(task, method, demos, seed, env_steps, run_dir: Path,
                      overrides=()) -> ReferenceConfig:
     """
-    Return the reference-loop run of the task's experiment file; env_steps 0: the file's budget.
+    Return one cell's ReferenceConfig from the task's experiment file (env_steps 0: its budget).
 
     The bags are imported through the replay node's contract into run_dir once.
     """
