@@ -31,10 +31,10 @@ from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.stop_request import RunStopped
 from csil_ros.reference.loop import ReferenceRun, run
 import matplotlib
-import torch
 
 matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
 
 NO_PERIODIC = 10 ** 12  # eval_every / checkpoint_every: only the evaluation at each count
 KL_BATCH = 1024  # online observations of the KL estimate
