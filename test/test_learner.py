@@ -120,7 +120,7 @@ def test_actor_warmup_shrinks_adams_first_steps_and_a_resumed_learner_continues_
         learner.config.finetune.actor_warmup_updates = warmup
         before = [p.detach().clone() for p in learner.nets.actor.parameters()]
         learner.update()
-        largest_step[warmup] = max(float((p - b).abs().max())
+        largest_step[warmup] = max(float((p.detach() - b).abs().max())
                                    for p, b in zip(learner.nets.actor.parameters(), before))
     # float32 parameters round a step of 3e-6 by up to ~2 %
     assert 0.9 * rate < largest_step[0] <= rate * 1.05
