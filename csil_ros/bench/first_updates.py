@@ -27,14 +27,11 @@ import sys
 from csil_ros.bench.sample_efficiency import (learning_overrides, normaliser, parse_override,
                                               record_settings, reference_config,
                                               SettingsMismatch)
+from csil_ros.bench.sample_efficiency_plots import plt, save_figure
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.stop_request import RunStopped
 from csil_ros.reference.loop import ReferenceRun, run
-import matplotlib
-
-matplotlib.use('Agg')  # files only
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+import torch
 
 NO_PERIODIC = 10 ** 12  # eval_every / checkpoint_every: only the evaluation at each count
 KL_BATCH = 1024  # online observations of the KL estimate
@@ -100,7 +97,7 @@ def first_updates(config, start_dir: Path, warmup: int, counts: list, score) -> 
     return {'warmup': warmup, 'rows': rows, 'lowest_score': min(r['score'] for r in rows)}
 
 
-def plot(path: Path, report: dict) -> None:
+def plot(path: Path, report: dict, overrides=()) -> None:
     """Score against updates (log axis), one line per warmup, BC's level dashed."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     for result in report['warmups']:
@@ -111,15 +108,10 @@ def plot(path: Path, report: dict) -> None:
                 label=label)
     ax.axhline(report['bc_score'], color='k', linestyle='--', label='BC')
     ax.set_xscale('log')
-    ax.set_xlabel('actor updates from BC')
-    ax.set_ylabel('success rate' if report['task'] == 'push' else 'normalised return')
-    ax.set_title(f'{report["task"]}, {report["demos"]} demos, seed {report["seed"]}: '
-                 f'the first updates, {report["eval_episodes"]} evaluation episodes')
-    ax.grid(alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, ax, path, 'actor updates from BC',
+                'success rate' if report['task'] == 'push' else 'normalised return',
+                f'{report["task"]}, {report["demos"]} demos, seed {report["seed"]}: the first '
+                f'updates, {report["eval_episodes"]} evaluation episodes', overrides)
 
 
 def main(argv=None) -> int:
@@ -151,7 +143,7 @@ def main(argv=None) -> int:
     cell = Path(args.results) / f'{args.task}_d{args.demos}_s{args.seed}'
     start_dir = cell / 'start'
     try:
-        record_settings(cell, start_overrides(args.overrides), no_run=False)
+        settings = record_settings(cell, start_overrides(args.overrides), no_run=False)
         config = start_state(args.task, args.demos, args.seed, start_dir, args.overrides)
         score = normaliser(args.task)
         bc = json.loads((start_dir / 'progress.json').read_text())['bc']
@@ -171,7 +163,7 @@ def main(argv=None) -> int:
         print(f'csil-ros bench first-updates: {error}', file=sys.stderr)
         return 1
     (cell / 'first_updates.json').write_text(json.dumps(report, indent=1))
-    plot(cell / 'first_updates.png', report)
+    plot(cell / 'first_updates.png', report, settings)
     print(f'BC {report["bc_score"]:.2f}; lowest score at the evaluated counts: '
           + ', '.join(f'warmup {r["warmup"]} {r["lowest_score"]:.2f}' for r in report['warmups'])
           + f'\n{cell / "first_updates.png"}')

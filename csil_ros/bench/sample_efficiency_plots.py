@@ -10,7 +10,7 @@ matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def _save(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
+def save_figure(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
     """Label, grid and legend ``ax``, write ``fig`` to ``path`` (its folder made) and close it."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -47,9 +47,9 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict, overrides=()) -> N
         level = sum(levels) / len(levels)
         name = f'BC {kind}' if len(bc_levels) > 1 else 'BC'
         ax.axhline(level, color='black', linestyle=style, label=f'{name} ({level:.2f})')
-    _save(fig, ax, path, 'environment steps',
-          'success rate' if task == 'push' else 'normalised return',
-          f'{task}, {demos} demonstrations: median and quartiles over seeds', overrides)
+    save_figure(fig, ax, path, 'environment steps',
+                'success rate' if task == 'push' else 'normalised return',
+                f'{task}, {demos} demonstrations: median and quartiles over seeds', overrides)
 
 
 def plot_by_demos(path: Path, task: str, cells: list, overrides=()) -> None:
@@ -84,6 +84,6 @@ def plot_by_demos(path: Path, task: str, cells: list, overrides=()) -> None:
     ax.set_xticks(range(len(counts)),
                   [f'{demos}\n' + ', '.join(f'{end / 1000:g}k' for end in ends[demos]) + ' steps'
                    for demos in counts])
-    _save(fig, ax, path, 'demonstrations (and collected steps at the final evaluation)',
-          'final success rate' if task == 'push' else 'final normalised return',
-          f'{task}: final score, median and quartiles over seeds', overrides)
+    save_figure(fig, ax, path, 'demonstrations (and collected steps at the final evaluation)',
+                'final success rate' if task == 'push' else 'final normalised return',
+                f'{task}: final score, median and quartiles over seeds', overrides)
