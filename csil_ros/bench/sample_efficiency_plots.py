@@ -10,15 +10,20 @@ matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def save_figure(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
-    """Label, grid and legend ``ax``, write ``fig`` to ``path`` (its folder made) and close it."""
+def label_axes(ax, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
+    """Label, grid and legend ``ax``; a variant's overrides go below the title."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    if overrides:  # a variant's figure says so, below the title
+    if overrides:
         title += '\n' + textwrap.fill('with ' + ', '.join(overrides), 90)
     ax.set_title(title, fontsize=10 if overrides else None)
     ax.grid(alpha=0.3)
     ax.legend(loc='best', fontsize=8)
+
+
+def save_figure(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
+    """Label ``ax`` (label_axes), write ``fig`` to ``path`` (its folder made) and close it."""
+    label_axes(ax, xlabel, ylabel, title, overrides)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
