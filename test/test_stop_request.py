@@ -65,6 +65,7 @@ def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatc
     assert not (run_dir / 'metrics.json').exists()  # not a finished run
     progress = json.loads((run_dir / 'progress.json').read_text())
     assert [row['env_steps'] for row in progress['evaluations']] == [150]
+    assert progress['resumed_at_steps'] == []
     assert signal.getsignal(signal.SIGTERM) is term  # restored
     monkeypatch.undo()
     assert loop.main(args) == 0
@@ -72,6 +73,9 @@ def test_reference_loop_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatc
     metrics = json.loads((run_dir / 'metrics.json').read_text())
     assert metrics['env_steps'] == 300 and metrics['updates'] == 201  # no step lost or redone
     assert [row['env_steps'] for row in metrics['evaluations']] == [150, 300]
+    # The resume started a fresh episode at step 170: the run says so.
+    assert metrics['resumed_at_steps'] == [170]
+    assert json.loads((run_dir / 'progress.json').read_text())['resumed_at_steps'] == [170]
 
 
 def pretrain_rows(run_dir):
@@ -106,6 +110,7 @@ def test_a_stop_in_critic_pretraining_keeps_bc_and_the_rerun_ends_as_if_never_st
     for row in resumed['evaluations'] + reference['evaluations']:
         del row['wall_s']
     assert resumed['evaluations'] == reference['evaluations']
+    assert resumed['resumed_at_steps'] == []  # a resume before collection changes nothing
 
 
 def test_a_stop_in_bc_says_nothing_was_kept(tmp_path, monkeypatch, capsys):

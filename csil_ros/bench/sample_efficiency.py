@@ -21,7 +21,10 @@ aggregate name them, so a variant's results are never read as the defaults'.
 
 `--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
-runs can be looked at while they go; such cells list `unfinished_seeds`.
+runs can be looked at while they go; such cells list `unfinished_seeds`. Reference-loop runs
+that were stopped and resumed in online collection (the resume starts a fresh episode, so the
+run is not the uninterrupted one) are listed per cell in `resumed_seeds` with their steps, and
+counted in results.md and the figures' legends.
 
 A run whose learner diverges (a non-finite loss) does not stop the grid, in either transport
 (through the node suite the learner node leaves learner/diverged.json and exits 1): its
@@ -244,6 +247,14 @@ def finished(run_dir: Path, kind: str) -> bool:
     return True
 
 
+def resumed_steps(run_dir: Path) -> list:
+    """Return the env steps at which a reference-loop run was resumed (none recorded: [])."""
+    for name in ('metrics.json', 'progress.json'):
+        if (run_dir / name).is_file():
+            return json.loads((run_dir / name).read_text()).get('resumed_at_steps', [])
+    return []
+
+
 def load_rows(run_dir: Path, name: str = 'metrics.json') -> list:
     """
     Return a run's evaluation rows, BC's level first (env_steps 0).
@@ -294,9 +305,10 @@ def results_table(cells: list, diverged: list = (), overrides: list = ()) -> str
     lines += ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
               'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
     for cell in cells:
-        unfinished = cell['unfinished_seeds']
-        seeds = f'{len(cell["seeds"])}' + (f' ({len(unfinished)} unfinished)' if unfinished
-                                           else '')
+        notes = [f'{len(cell[key])} {word}' for key, word in (
+            ('unfinished_seeds', 'unfinished'), ('resumed_seeds', 'resumed'))
+            if cell.get(key)]
+        seeds = f'{len(cell["seeds"])}' + (f' ({", ".join(notes)})' if notes else '')
         wall = cell['wall_s_per_100k_env_steps']
         lines.append(
             f'| {cell["task"]} | {cell["demos"]} | {cell["label"]} | {seeds} | '
@@ -338,7 +350,7 @@ def run_grid(args) -> dict:
         for demos in args.demos:
             cells = {}
             for label, method, kind in runs:
-                curves, walls, unfinished = {}, [], []
+                curves, walls, unfinished, resumed = {}, [], [], {}
                 overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
                     run_dir = results / task / f'd{demos}' / label / f's{seed}'
@@ -364,12 +376,15 @@ def run_grid(args) -> dict:
                                                                            error))
                             continue
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
+                    if resumed_steps(run_dir):
+                        resumed[seed] = resumed_steps(run_dir)
                     walls.append(wall_per_100k_env_steps(rows))
                 if not curves:
                     continue
                 known = [wall for wall in walls if wall is not None]
                 cell = cells[label] = {
                     'policy_kind': kind, **cell_summary(curves), 'unfinished_seeds': unfinished,
+                    'resumed_seeds': resumed,
                     'wall_s_per_100k_env_steps': float(np.median(known)) if known else None}
                 aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
                                            'label': label, **cell})

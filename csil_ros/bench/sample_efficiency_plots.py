@@ -35,14 +35,17 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict, overrides=()) -> N
     Median and quartile band per label against env steps, BC's median level dashed.
 
     One BC level per policy kind (cell['policy_kind']): each kind has its own BC policy. The
-    legend counts a cell's seeds and, of them, the unfinished runs (`--no-run` aggregates).
+    legend counts a cell's seeds and, of them, the unfinished runs (`--no-run` aggregates) and
+    the resumed ones (a resume starts a fresh episode: not the uninterrupted run).
     """
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     bc_levels = defaultdict(list)
     for label, cell in cells.items():
         steps = cell['env_steps']
-        unfinished = len(cell.get('unfinished_seeds', []))
-        count = f'n={len(cell["seeds"])}' + (f', {unfinished} unfinished' if unfinished else '')
+        count = ', '.join([f'n={len(cell["seeds"])}'] + [
+            f'{len(cell[key])} {word}' for key, word in (('unfinished_seeds', 'unfinished'),
+                                                         ('resumed_seeds', 'resumed'))
+            if cell.get(key)])
         line, = ax.plot(steps, cell['median'], marker='o', markersize=3,
                         label=f'{label} ({count})')
         ax.fill_between(steps, cell['q25'], cell['q75'], color=line.get_color(), alpha=0.2)

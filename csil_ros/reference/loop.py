@@ -122,6 +122,9 @@ class ReferenceRun:
         self.actions = ActionQueue(action_dim)  # the running chunk of the collecting policy
         self.env_steps, self.history, self.bc_level, self.wall_offset = 0, [], None, 0.0
         self.next_phase = 'bc'  # then 'critic_pretrain' (coherent methods), then 'online'
+        # Steps at which online collection was resumed: a resume starts a fresh episode, so the
+        # run is not the uninterrupted one; the aggregates say which seeds were resumed.
+        self.resumed_at = []
 
     def _explore(self, obs):
         scale = self.config.exploration_scale
@@ -198,6 +201,8 @@ class ReferenceRun:
         SIGINT or SIGTERM stops it after the current step with a checkpoint (RunStopped).
         """
         cfg, start = self.config, time.time() - self.wall_offset
+        if 0 < self.env_steps < cfg.env_steps:
+            self.resumed_at.append(self.env_steps)
         obs, _ = self.env.reset(seed=cfg.seed * 1000 + 500_000 + self.env_steps)
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, desc=f'{cfg.method} online',
                    unit='step', disable=not self.progress, mininterval=1.0)
@@ -252,7 +257,8 @@ class ReferenceRun:
                   f'({row["updates"]} updates, {wall_s:.0f} s)')
 
     def _write_progress(self):
-        results.write_progress(self.run_dir, self.bc_level, self.history, self.config.env_steps)
+        results.write_progress(self.run_dir, self.bc_level, self.history, self.config.env_steps,
+                               self.resumed_at)
 
     def save_checkpoint(self):
         """Write learner (with online replay) and loop state atomically."""
@@ -260,7 +266,8 @@ class ReferenceRun:
                  'loop': {'env_steps': self.env_steps, 'wall_offset': self.wall_offset,
                           'history': json.dumps(self.history),
                           'bc_level': json.dumps(self.bc_level),
-                          'next_phase': self.next_phase}}
+                          'next_phase': self.next_phase,
+                          'resumed_at': json.dumps(self.resumed_at)}}
         save_checkpoint(self.run_dir / 'checkpoint.pt', state)
 
     def restore(self, state):
@@ -272,6 +279,7 @@ class ReferenceRun:
         self.bc_level = json.loads(loop['bc_level'])
         # Checkpoints from before phase checkpoints were written only after pretraining.
         self.next_phase = loop.get('next_phase', 'online')
+        self.resumed_at = json.loads(loop.get('resumed_at', '[]'))  # older: none recorded
         self._write_progress()  # a run started before progress.json existed gets one here
 
     def finish(self) -> dict:
@@ -282,7 +290,8 @@ class ReferenceRun:
                    'demo_transitions': len(self.demos.observation),
                    'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
                    'wall_s': round(self.wall_offset, 1), 'success_task': self.success_task,
-                   'bc': self.bc_level, 'final': final, 'config': _jsonable(self.config)}
+                   'bc': self.bc_level, 'final': final, 'resumed_at_steps': self.resumed_at,
+                   'config': _jsonable(self.config)}
         if self.demo_stats:
             summary['expert_success_rate'] = float(np.mean([s['success']
                                                             for s in self.demo_stats]))

@@ -60,15 +60,17 @@ def write_metrics(run_dir: Path, history: list, summary: dict) -> None:
         json.dump({**summary, 'evaluations': history}, handle, indent=2)
 
 
-def write_progress(run_dir: Path, bc_level: dict, history: list, env_steps_budget: int) -> None:
+def write_progress(run_dir: Path, bc_level: dict, history: list, env_steps_budget: int,
+                   resumed_at=()) -> None:
     """
-    Write progress.json: BC's level and the evaluations so far, replaced atomically.
+    Write progress.json: BC's level, the evaluations so far and the resumes, atomically.
 
     Long runs (hours per locomotion seed here) can be looked at, and aggregated by `csil-ros
     bench sample-efficiency --no-run`, before metrics.json exists.
     """
     replace_file(run_dir / 'progress.json', json.dumps(
-        {'env_steps_budget': env_steps_budget, 'bc': bc_level, 'evaluations': history}).encode())
+        {'env_steps_budget': env_steps_budget, 'bc': bc_level, 'evaluations': history,
+         'resumed_at_steps': list(resumed_at)}).encode())
 
 
 def plot_learning_curve(path: Path, history: list, bc_level: dict, title: str,
