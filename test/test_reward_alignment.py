@@ -67,6 +67,8 @@ def test_a_csil_run_is_scored_by_both_reward_models_without_touching_its_folder(
     # pi_BC's first episodes are the run's BC evaluation, on the same seeds.
     assert [r['return'] for r in bc_episodes[:2]] == pytest.approx(bc_evaluation['returns'])
     assert (out / 'reward_alignment.png').stat().st_size > 10_000
+    assert sorted(p.name for p in out.iterdir()) == ['reward_alignment.json',
+                                                     'reward_alignment.png']
     assert {p.name: p.stat().st_mtime_ns for p in run.iterdir() if p != out} == before
 
     assert reward_alignment.main(args) == 0  # everything random is seeded

@@ -30,6 +30,7 @@ import argparse
 import json
 from pathlib import Path
 import sys
+import tempfile
 
 from csil_ros.bench.sample_efficiency import normaliser
 from csil_ros.bench.sample_efficiency_plots import label_axes, plt
@@ -161,15 +162,25 @@ def _within(rows, reward: str, success_task: bool) -> dict:
     return within
 
 
-def measure(run_dir: Path, out_dir: Path, episodes: int, noise_stds) -> dict:
-    """Roll out every behaviour, score each episode both ways; return the report."""
+def restored_run(run_dir: Path) -> ReferenceRun:
+    """Return the run rebuilt from its config.yaml and checkpoint.pt, its files left alone."""
     config = load_config(str(run_dir / 'config.yaml'), {})
     if config.learner.policy.chunk != 1:
         raise ValueError(f'policy.chunk is {config.learner.policy.chunk}: the alignment scores '
                          'single-step actions (chunk 1)')
     config.demos = str(run_dir / 'demos.safetensors')  # the demonstrations the run used
-    experiment = ReferenceRun(config, out_dir, progress=False)
-    experiment.restore(load_checkpoint(run_dir / 'checkpoint.pt'))
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    # A ReferenceRun writes its demonstrations and progress.json where it runs: a scratch folder.
+    with tempfile.TemporaryDirectory() as scratch:
+        experiment = ReferenceRun(config, Path(scratch), progress=False)
+        experiment.restore(state)
+    return experiment
+
+
+def measure(run_dir: Path, episodes: int, noise_stds) -> dict:
+    """Roll out every behaviour, score each episode both ways; return the report."""
+    experiment = restored_run(run_dir)
+    config = experiment.config
     learner = experiment.learner
     if learner.nets.reference is None:
         raise ValueError(f'{run_dir} is a {config.method} run before or without pi_BC as reward '
@@ -275,7 +286,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out) if args.out else run_dir / 'reward_alignment'
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
-        report = measure(run_dir, out_dir, args.episodes, args.noise)
+        report = measure(run_dir, args.episodes, args.noise)
     except (OSError, ValueError) as error:
         print(f'csil-ros bench reward-alignment: {error}', file=sys.stderr)
         return 2
