@@ -107,11 +107,16 @@ def behaviours(learner, finetuned: bool, expert, noise_stds, seed: int) -> dict:
     return acts
 
 
+def _steps(module, episode):
+    """Return the episode's (observation, action) per step as tensors on module's device."""
+    device = next(module.parameters()).device
+    return (torch.as_tensor(episode['observations'][:-1], dtype=torch.float32, device=device),
+            torch.as_tensor(episode['actions'], dtype=torch.float32, device=device))
+
+
 def step_rewards(model, settings, episode) -> np.ndarray:
     """Return alpha (log q(a|s) - log p(a)) of each step of the episode under reward model q."""
-    device = next(model.parameters()).device
-    obs = torch.as_tensor(episode['observations'][:-1], dtype=torch.float32, device=device)
-    action = torch.as_tensor(episode['actions'], dtype=torch.float32, device=device)
+    obs, action = _steps(model, episode)
     with torch.no_grad():
         reward = losses.coherent_reward(model(obs).log_prob(action), settings.prior_log_prob,
                                         settings.alpha)
@@ -120,9 +125,7 @@ def step_rewards(model, settings, episode) -> np.ndarray:
 
 def bc_fit(reference, episode) -> dict:
     """Return the median |a - pi_BC mode| and (Gaussian kinds) pi_BC's pre-tanh std per step."""
-    device = next(reference.parameters()).device
-    obs = torch.as_tensor(episode['observations'][:-1], dtype=torch.float32, device=device)
-    action = torch.as_tensor(episode['actions'], dtype=torch.float32, device=device)
+    obs, action = _steps(reference, episode)
     with torch.no_grad():
         dist = reference(obs)
         fit = {'action_error': float((action - dist.mode()).abs().median())}
