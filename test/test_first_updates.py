@@ -28,6 +28,9 @@ def test_first_updates_per_warmup_from_one_kept_start_state(tmp_path, capsys):
     start = json.loads((cell / 'start' / 'metrics.json').read_text())
     assert start['updates'] == 0  # the start state stops before the first update
     assert start['env_steps'] == 199
+    # Each warmup resumes collection from the start state once, however many counts it runs.
+    assert json.loads((cell / 'warmup_0' / 'progress.json').read_text())[
+        'resumed_at_steps'] == [199]
 
     bc_log = (cell / 'start' / 'pretrain.csv').stat().st_mtime_ns
     assert main(args) == 0  # the start state is reused, and the updates repeat exactly

@@ -23,19 +23,21 @@ def test_ranks_spearman_and_auc():
     assert reward_alignment.auc(-x, success) == pytest.approx(0.0)
     assert reward_alignment.auc(np.zeros(5), success) == pytest.approx(0.5)
     assert reward_alignment.auc(x, np.zeros(5, dtype=bool)) is None
-    # One success above two of three failures: U = 2 of n+ n- = 3.
+    # The success (1.0) is above one of the three failures (0.0): U = 1 of n+ n- = 3.
     assert reward_alignment.auc([1.0, 0.0, 2.0, 3.0], [True, False, False, False]) == \
         pytest.approx(1 / 3)
 
 
 @pytest.fixture(scope='module')
 def tiny_runs(tmp_path_factory):
-    """Return the results folder of one tiny CSIL and one tiny SQIL run on push."""
+    """Return the results folder of tiny CSIL (HetStat, flow matching) and SQIL runs on push."""
     results = tmp_path_factory.mktemp('alignment_runs')
+    common = ['--transport', 'reference', '--seeds', '0', '--env-steps', '220', '--results',
+              str(results)] + TINY
     with contextlib.redirect_stdout(io.StringIO()):
-        assert sample_efficiency.main(
-            ['--transport', 'reference', '--methods', 'csil', 'sqil', '--seeds', '0',
-             '--env-steps', '220', '--results', str(results)] + TINY) == 0
+        assert sample_efficiency.main(['--methods', 'csil', 'sqil'] + common) == 0
+        assert sample_efficiency.main(['--methods', 'csil', '--policy-kinds', 'flow_matching']
+                                      + common) == 0
     return results
 
 
@@ -46,23 +48,26 @@ def test_a_csil_run_is_scored_by_both_reward_models_without_touching_its_folder(
     args = ['--run', str(run), '--episodes', '3', '--noise', '0.2', '--json']
     assert reward_alignment.main(args) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert list(report['behaviours']) == ['pi_BC mean', 'pi_BC sampled', 'pi_BC mean + noise 0.2',
-                                          'finetuned actor mean', 'expert', 'random']
+    assert list(report['behaviours']) == ['pi_BC mode', 'pi_BC sampled', 'pi_BC mode + noise 0.2',
+                                          'finetuned actor mode', 'expert', 'random']
     assert report['updates'] == 21 and report['task'] == 'push' and report['success_task']
     assert set(report['alignment']) == {'pi_BC', 'refined'}  # 21 refinements moved it
     for stats in report['alignment'].values():
         assert stats['all']['episodes'] == 18 and stats['near_bc']['episodes'] == 9
-        assert all(value is None or -1.0 <= value <= 1.0
-                   for group in stats.values() for value in (group['spearman'], group['auc']))
+        for group in stats.values():
+            assert group['auc'] is None or 0.0 <= group['auc'] <= 1.0
+            assert all(v is None or -1.0 <= v <= 1.0
+                       for v in (group['spearman'], group['spearman_per_step']))
     behaviours = report['behaviours']
     assert behaviours['expert']['score_mean'] == 1.0  # the scripted demonstrator
-    assert behaviours['pi_BC mean']['bc_fit']['action_error'] < 1e-6  # it acts at the mode
+    assert behaviours['pi_BC mode']['bc_fit']['action_error'] < 1e-6  # it acts at the mode
+    assert 0.0 < behaviours['pi_BC mode']['bc_fit']['action_std'] < 1.0
     assert behaviours['random']['bc_fit']['action_error'] > 0.1
     assert all(set(b['alignment']) == {'pi_BC', 'refined'} for b in behaviours.values())
 
     out = run / 'reward_alignment'
     full = json.loads((out / 'reward_alignment.json').read_text())
-    bc_episodes = [r for r in full['episodes'] if r['behaviour'] == 'pi_BC mean']
+    bc_episodes = [r for r in full['episodes'] if r['behaviour'] == 'pi_BC mode']
     bc_evaluation = json.loads((run / 'progress.json').read_text())['bc']
     # pi_BC's first episodes are the run's BC evaluation, on the same seeds.
     assert [r['return'] for r in bc_episodes[:2]] == pytest.approx(bc_evaluation['returns'])
@@ -81,3 +86,14 @@ def test_runs_without_pi_bc_as_reward_are_refused(tiny_runs, tmp_path, capsys):
     assert 'a coherent method after BC is needed' in capsys.readouterr().err
     assert reward_alignment.main(['--run', str(tmp_path / 'missing')]) == 2
     assert 'config.yaml' in capsys.readouterr().err
+    assert not (tmp_path / 'missing').exists()  # a mistyped folder is not made
+
+
+def test_a_finetuned_flow_matching_run_is_scored_too(tiny_runs, tmp_path, capsys):
+    """Its mode integrates the velocity network: the rollouts must not build a graph."""
+    run = tiny_runs / 'push' / 'd10' / 'csil-flow_matching' / 's0'
+    assert reward_alignment.main(['--run', str(run), '--episodes', '2', '--noise', '0.2',
+                                  '--out', str(tmp_path), '--json']) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report['updates'] == 21 and 'finetuned actor mode' in report['behaviours']
+    assert 'action_std' not in report['behaviours']['pi_BC mode']['bc_fit']  # no single std

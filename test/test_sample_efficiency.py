@@ -83,7 +83,7 @@ def test_tiny_grid_runs_and_resumes(tiny_grid, tmp_path, capsys):
     aggregate = json.loads(first.strip().splitlines()[-1])
     (cell,) = aggregate['cells']
     assert cell['env_steps'] == [0, 200, 400] and cell['seeds'] == [0, 1]
-    assert cell['resumed_seeds'] == {}  # both ran uninterrupted
+    assert cell['resumed_seeds'] == []  # both ran uninterrupted
     finals = [json.loads((tmp_path / 'push' / 'd10' / 'csil' / f's{s}' / 'metrics.json')
                          .read_text())['evaluations'][-1]['eval_success_rate'] for s in (0, 1)]
     assert cell['final_median'] == pytest.approx(np.median(finals))
@@ -134,7 +134,6 @@ def test_no_run_aggregates_unfinished_runs_from_their_progress(tiny_grid, tmp_pa
     assert progress['evaluations'] == metrics['evaluations'] and progress['bc'] == metrics['bc']
     assert progress['env_steps_budget'] == 400
     (run_dir / 'summary.json').unlink()  # as a run stopped before its budget leaves it
-    (run_dir / 'metrics.json').unlink()
     # As the loop records a resume at step 170 (test_stop_request.py makes one for real).
     progress['resumed_at_steps'] = [170]
     (run_dir / 'progress.json').write_text(json.dumps(progress))
@@ -144,7 +143,7 @@ def test_no_run_aggregates_unfinished_runs_from_their_progress(tiny_grid, tmp_pa
     assert 'running' not in out and 'seeds [0] unfinished' in out
     (cell,) = json.loads(out.strip().splitlines()[-1])['cells']
     assert cell['seeds'] == [0] and cell['unfinished_seeds'] == [0]  # seed 1: no folder
-    assert cell['resumed_seeds'] == {'0': [170]}
+    assert cell['resumed_seeds'] == [{'seed': 0, 'at_steps': [170]}]
     assert cell['env_steps'] == [0, 200, 400]
     assert cell['final_median'] == metrics['evaluations'][-1]['eval_success_rate']
     assert '| push | 10 | csil | 1 (1 unfinished, 1 resumed) |' in (

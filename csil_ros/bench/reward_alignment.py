@@ -13,17 +13,20 @@ refined reward model, and says how far the two orders agree:
     csil-ros bench reward-alignment --run runs/hopper_d10/hopper/d10/csil/s0 --episodes 20 --json
 
 Behaviours, each on the same env seeds (the run's evaluation seeds first, so pi_BC's first episodes
-are the run's BC evaluation): pi_BC's mean action (the deployed policy), pi_BC sampled (how online
-data is collected), pi_BC's mean plus Gaussian noise of each --noise std in the unit action, the
-run's finetuned actor (after updates), the task's expert and the uniform random policy. Agreement:
-Spearman's rank correlation of coherent return and task score, and on tasks with success the AUC
+are the run's BC evaluation): pi_BC's mode (tanh of its mean for the tanh-Gaussian kinds: the
+deployed policy), pi_BC sampled (how the BC-collected warm-up gathers data), pi_BC's mode plus
+Gaussian noise of each --noise std in the unit action, the run's finetuned actor's mode (after
+updates), the task's expert (where it has one) and the uniform random policy. Agreement: Spearman's
+rank correlation of coherent return and task score (also of the per-step mean reward, since on
+tasks that end early the length alone ties a sum to the return), and on tasks with success the AUC
 (the probability that a successful episode has the higher coherent return than a failed one; 0.5 is
-no signal), over all episodes, over the episodes of pi_BC and its perturbations only (the states
-finetuning starts from), and within each behaviour. Per behaviour also the median per-step reward
-and how well pi_BC fits the actions taken (median |a - mode| against its median std): a confident
-pi_BC that is wrong on the demonstrator's fresh states penalises the demonstrator. Writes
-reward_alignment.json and reward_alignment.png (coherent return against task score, per reward
-model) to --out (default: <run>/reward_alignment, so the run folder itself is left as it was).
+no signal) with the mean coherent return of successes and failures, over all episodes, over the
+episodes of pi_BC and its perturbations only (the states finetuning starts from), and within each
+behaviour. Per behaviour also how well pi_BC fits the actions taken (median |a - mode| against
+pi_BC's median action std there): a confident pi_BC that is wrong on the demonstrator's fresh
+states penalises the demonstrator. The run is rebuilt on the CPU. Writes reward_alignment.json
+(every episode) and reward_alignment.png (coherent return against task score, per reward model) to
+--out (default: <run>/reward_alignment, the only thing the run folder gains).
 """
 
 import argparse
@@ -31,6 +34,7 @@ import json
 from pathlib import Path
 import sys
 import tempfile
+import zlib
 
 from csil_ros.bench.sample_efficiency import normaliser
 from csil_ros.bench.sample_efficiency_plots import label_axes, plt
@@ -76,34 +80,46 @@ def auc(values, positive):
 
 
 def behaviours(learner, finetuned: bool, expert, noise_stds, seed: int) -> dict:
-    """Return name -> (act(obs), reset(episode seed)); the random ones seeded by seed."""
-    generator = torch.Generator(device=learner.device).manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    dim = learner.action_dim
+    """
+    Return name -> (act(obs), reset(episode seed)).
 
-    def distribution(net, obs):
-        with torch.no_grad():
-            return net(torch.as_tensor(np.asarray(obs, dtype=np.float32), device=learner.device))
+    Each random behaviour draws from its own generator, reseeded from (seed, its episode seed)
+    at every episode, so an episode does not depend on which other behaviours ran before it.
+    """
+    dim, device = learner.action_dim, learner.device
+    generator = torch.Generator(device=device)
+    rngs = {}
 
-    def mean_of(net):
-        return lambda obs: distribution(net, obs).mode().cpu().numpy()
+    def reseeder(name):
+        def reset(episode_seed):
+            rngs[name] = np.random.default_rng([seed, episode_seed, zlib.crc32(name.encode())])
+            generator.manual_seed(seed * 1_000_003 + episode_seed)
+        return reset
 
-    def noisy(std):
-        mean = mean_of(learner.nets.reference)
-        return lambda obs: np.clip(mean(obs) + rng.normal(0.0, std, dim), -1.0, 1.0)
+    @torch.no_grad()  # flow-matching modes integrate the velocity network: no graph
+    def mode(net, obs):
+        obs = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device)
+        return net(obs).mode().cpu().numpy()
 
-    def nothing(episode_seed):
-        return None
+    @torch.no_grad()
+    def sample(obs):
+        obs = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device)
+        return learner.nets.reference(obs).rsample(generator).cpu().numpy()
 
-    acts = {f'{NEAR_BC} mean': (mean_of(learner.nets.reference), nothing),
-            f'{NEAR_BC} sampled': (lambda obs: distribution(learner.nets.reference, obs)
-                                   .rsample(generator).cpu().numpy(), nothing)}
+    def noisy(name, std):
+        return lambda obs: np.clip(mode(learner.nets.reference, obs)
+                                   + rngs[name].normal(0.0, std, dim), -1.0, 1.0)
+
+    acts = {f'{NEAR_BC} mode': (lambda obs: mode(learner.nets.reference, obs), reseeder('')),
+            f'{NEAR_BC} sampled': (sample, reseeder(''))}
     for std in noise_stds:
-        acts[f'{NEAR_BC} mean + noise {std:g}'] = (noisy(std), nothing)
+        name = f'{NEAR_BC} mode + noise {std:g}'
+        acts[name] = (noisy(name, std), reseeder(name))
     if finetuned:
-        acts['finetuned actor mean'] = (mean_of(learner.nets.actor), nothing)
-    acts['expert'] = (expert.act, lambda s: expert.reset(np.random.default_rng(s)))
-    acts['random'] = (lambda obs: rng.uniform(-1.0, 1.0, dim), nothing)
+        acts['finetuned actor mode'] = (lambda obs: mode(learner.nets.actor, obs), reseeder(''))
+    if expert is not None:
+        acts['expert'] = (expert.act, lambda s: expert.reset(np.random.default_rng(s)))
+    acts['random'] = (lambda obs: rngs['random'].uniform(-1.0, 1.0, dim), reseeder('random'))
     return acts
 
 
@@ -124,13 +140,18 @@ def step_rewards(model, settings, episode) -> np.ndarray:
 
 
 def bc_fit(reference, episode) -> dict:
-    """Return the median |a - pi_BC mode| and (Gaussian kinds) pi_BC's pre-tanh std per step."""
+    """
+    Return the median |a - pi_BC mode| per step and, for tanh-Gaussian kinds, pi_BC's std there.
+
+    The std is the action's (after tanh, to first order: scale (1 - tanh(loc)^2)), so that it is
+    in the units of the action error; flows have no single std.
+    """
     obs, action = _steps(reference, episode)
     with torch.no_grad():
         dist = reference(obs)
         fit = {'action_error': float((action - dist.mode()).abs().median())}
-        if hasattr(dist, 'scale'):  # flows have no single std
-            fit['std'] = float(dist.scale.median())
+        if hasattr(dist, 'scale') and hasattr(dist, 'loc'):
+            fit['action_std'] = float((dist.scale * (1.0 - torch.tanh(dist.loc) ** 2)).median())
     return fit
 
 
@@ -145,24 +166,25 @@ def reward_models(learner) -> dict:
 
 
 def agreement(rows, reward: str, success_task: bool) -> dict:
-    """Return Spearman (and AUC on success tasks) over all episodes and the near-BC ones."""
-    result = {}
-    for group, chosen in (('all', rows), ('near_bc', [r for r in rows
-                                                      if r['behaviour'].startswith(NEAR_BC)])):
-        values = [r['coherent_return'][reward] for r in chosen]
-        result[group] = {'episodes': len(chosen),
-                         'spearman': spearman(values, [r['score'] for r in chosen])}
-        if success_task:
-            result[group]['auc'] = auc(values, [r['success'] for r in chosen])
+    """Return Spearman (and AUC on success tasks) of coherent return and score over rows."""
+    values = [r['coherent_return'][reward] for r in rows]
+    scores = [r['score'] for r in rows]
+    # Per-step means too: where episodes end early (Hopper falls) length alone ties a sum of
+    # positive rewards to the return.
+    result = {'episodes': len(rows), 'spearman': spearman(values, scores),
+              'spearman_per_step': spearman([r['coherent_step_mean'][reward] for r in rows],
+                                            scores)}
+    if success_task:
+        result['auc'] = auc(values, [r['success'] for r in rows])
+        for outcome, name in ((True, 'success'), (False, 'failure')):
+            chosen = [v for v, r in zip(values, rows) if r['success'] == outcome]
+            result[f'coherent_return_mean_{name}'] = float(np.mean(chosen)) if chosen else None
     return result
 
 
-def _within(rows, reward: str, success_task: bool) -> dict:
-    values = [r['coherent_return'][reward] for r in rows]
-    within = {'spearman': spearman(values, [r['score'] for r in rows])}
-    if success_task:
-        within['auc'] = auc(values, [r['success'] for r in rows])
-    return within
+def groups(rows) -> dict:
+    """Return the episode groups the agreement is reported over: all, and near BC."""
+    return {'all': rows, 'near_bc': [r for r in rows if r['behaviour'].startswith(NEAR_BC)]}
 
 
 def restored_run(run_dir: Path) -> ReferenceRun:
@@ -172,7 +194,8 @@ def restored_run(run_dir: Path) -> ReferenceRun:
         raise ValueError(f'policy.chunk is {config.learner.policy.chunk}: the alignment scores '
                          'single-step actions (chunk 1)')
     config.demos = str(run_dir / 'demos.safetensors')  # the demonstrations the run used
-    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    config.learner.device = 'cpu'  # one observation at a time: a run trained on a GPU too
+    state = load_checkpoint(run_dir / 'checkpoint.pt')  # tensors mapped to the CPU
     # A ReferenceRun writes its demonstrations and progress.json where it runs: a scratch folder.
     with tempfile.TemporaryDirectory() as scratch:
         experiment = ReferenceRun(config, Path(scratch), progress=False)
@@ -180,58 +203,71 @@ def restored_run(run_dir: Path) -> ReferenceRun:
     return experiment
 
 
+def expert_or_none(task: str, env):
+    """Return the task's expert, or None (with a note) where the task has none."""
+    try:
+        return make_expert(task, env)
+    except ValueError as error:
+        print(f'no expert behaviour: {error}', file=sys.stderr)
+        return None
+
+
+def episode_row(name, seed, episode, stats, score, models, learner) -> dict:
+    """Return one episode's task score, coherent returns and pi_BC's fit to its actions."""
+    rewards = {m: step_rewards(model, learner.settings, episode) for m, model in models.items()}
+    if not all(np.isfinite(r).all() for r in rewards.values()):
+        raise ValueError(f'{name}, episode seed {seed}: a non-finite coherent reward')
+    return {'behaviour': name, 'seed': seed, 'return': stats['return'],
+            'success': stats['success'], 'length': stats['length'],
+            'score': score({'eval_return_mean': stats['return'],
+                            'eval_success_rate': float(stats['success'])}),
+            'coherent_return': {m: float(r.sum()) for m, r in rewards.items()},
+            'coherent_step_mean': {m: float(r.mean()) for m, r in rewards.items()},
+            'bc_fit': bc_fit(learner.nets.reference, episode)}
+
+
+def summarise(rows, models, success_task: bool) -> dict:
+    """Return per behaviour: mean score and coherent returns, pi_BC's fit, the agreement."""
+    summary = {}
+    for name in dict.fromkeys(r['behaviour'] for r in rows):
+        chosen = [r for r in rows if r['behaviour'] == name]
+        summary[name] = {
+            'score_mean': float(np.mean([r['score'] for r in chosen])),
+            'coherent_return_mean': {m: float(np.mean([r['coherent_return'][m] for r in chosen]))
+                                     for m in models},
+            'bc_fit': {key: float(np.median([r['bc_fit'][key] for r in chosen]))
+                       for key in chosen[0]['bc_fit']},
+            'alignment': {m: agreement(chosen, m, success_task) for m in models}}
+    return summary
+
+
 def measure(run_dir: Path, episodes: int, noise_stds) -> dict:
     """Roll out every behaviour, score each episode both ways; return the report."""
     experiment = restored_run(run_dir)
-    config = experiment.config
-    learner = experiment.learner
+    config, learner = experiment.config, experiment.learner
     if learner.nets.reference is None:
         raise ValueError(f'{run_dir} is a {config.method} run before or without pi_BC as reward '
                          '(a coherent method after BC is needed: csil, csil_mlp, csil_no_refine)')
     updates = learner.counters['updates']
-    models = reward_models(learner)
-    score = normaliser(config.task)
-    acts = behaviours(learner, updates > 0, make_expert(config.task, experiment.env),
+    models, score = reward_models(learner), normaliser(config.task)
+    acts = behaviours(learner, updates > 0, expert_or_none(config.task, experiment.env),
                       noise_stds, config.seed)
     first_seed = EVAL_SEED_OFFSET + config.seed * 1000  # the run's evaluation episodes
     rows = []
     with tqdm(total=len(acts) * episodes, unit='episode', desc='reward alignment') as bar:
         for name, (act, reset) in acts.items():
-            for index in range(episodes):
-                reset(first_seed + index)
-                episode, stats = run_episode(experiment.env, act, first_seed + index)
-                rewards = {m: step_rewards(model, learner.settings, episode)
-                           for m, model in models.items()}
-                rows.append({'behaviour': name, 'seed': first_seed + index,
-                             'return': stats['return'], 'success': stats['success'],
-                             'length': stats['length'],
-                             'score': score({'eval_return_mean': stats['return'],
-                                             'eval_success_rate': float(stats['success'])}),
-                             'coherent_return': {m: float(r.sum()) for m, r in rewards.items()},
-                             'step_reward_median': {m: float(np.median(r))
-                                                    for m, r in rewards.items()},
-                             'bc_fit': bc_fit(learner.nets.reference, episode)})
+            for seed in range(first_seed, first_seed + episodes):
+                reset(seed)
+                episode, stats = run_episode(experiment.env, act, seed)
+                rows.append(episode_row(name, seed, episode, stats, score, models, learner))
                 bar.update()
-    summary = {}
-    for name in acts:
-        chosen = [r for r in rows if r['behaviour'] == name]
-        summary[name] = {'score_mean': float(np.mean([r['score'] for r in chosen])),
-                         'coherent_return_mean': {m: float(np.mean([r['coherent_return'][m]
-                                                                    for r in chosen]))
-                                                  for m in models},
-                         'step_reward_median': {m: float(np.median([r['step_reward_median'][m]
-                                                                    for r in chosen]))
-                                                for m in models},
-                         'bc_fit': {key: float(np.median([r['bc_fit'][key] for r in chosen]))
-                                    for key in chosen[0]['bc_fit']},
-                         'alignment': {m: _within(chosen, m, experiment.success_task)
-                                       for m in models}}
     success_task = experiment.success_task
     return {'task': config.task, 'method': config.method, 'seed': config.seed,
             'demos': experiment.demos.num_episodes, 'updates': updates, 'run': str(run_dir),
             'episodes_per_behaviour': episodes, 'noise_stds': list(noise_stds),
-            'success_task': success_task, 'behaviours': summary,
-            'alignment': {m: agreement(rows, m, success_task) for m in models},
+            'success_task': success_task, 'behaviours': summarise(rows, models, success_task),
+            'alignment': {m: {group: agreement(chosen, m, success_task)
+                              for group, chosen in groups(rows).items()} for m in models},
             'episodes': rows}
 
 
@@ -240,21 +276,20 @@ def plot(path: Path, report: dict) -> None:
     models = list(report['alignment'])
     fig, axes = plt.subplots(1, len(models), figsize=(6.4 * len(models), 4.4), dpi=110,
                              squeeze=False)
-    jitter = np.random.default_rng(0)  # spreads the 0/1 scores of a success task
+    episodes = report['episodes']
+    # Spreads the 0/1 scores of a success task; one draw per episode, the same in every panel.
+    jitter = (np.random.default_rng(0).uniform(-0.08, 0.08, len(episodes))
+              if report['success_task'] else np.zeros(len(episodes)))
     for ax, model in zip(axes[0], models):
         for name in report['behaviours']:
-            chosen = [r for r in report['episodes'] if r['behaviour'] == name]
-            y = np.array([r['score'] for r in chosen], dtype=np.float64)
-            if report['success_task']:
-                y = y + jitter.uniform(-0.08, 0.08, len(y))
-            ax.scatter([r['coherent_return'][model] for r in chosen], y, s=14, alpha=0.6,
+            chosen = [i for i, r in enumerate(episodes) if r['behaviour'] == name]
+            ax.scatter([episodes[i]['coherent_return'][model] for i in chosen],
+                       [episodes[i]['score'] + jitter[i] for i in chosen], s=14, alpha=0.6,
                        label=name)
         # Episodes off pi_BC's mode reach -1e4 while BC's own sit at +1e2 to +1e3.
         ax.set_xscale('symlog', linthresh=100.0)
         stats = report['alignment'][model]
-        text = ', '.join(f'{group}: Spearman {_fmt(values["spearman"])}'
-                         + (f', AUC {_fmt(values["auc"])}' if 'auc' in values else '')
-                         for group, values in stats.items())
+        text = ', '.join(f'{group}: {_statistics(values)}' for group, values in stats.items())
         ylabel = ('success (jittered)' if report['success_task'] else 'normalised return')
         title = (f'{report["task"]}, {report["demos"]} demos, seed {report["seed"]}, '
                  f'{report["updates"]} updates: reward {model}\n{text}')
@@ -268,6 +303,11 @@ def _fmt(value) -> str:
     return 'n/a' if value is None else f'{value:.2f}'
 
 
+def _statistics(values: dict) -> str:
+    return f'Spearman {_fmt(values["spearman"])}' + (
+        f', AUC {_fmt(values["auc"])}' if 'auc' in values else '')
+
+
 def main(argv=None) -> int:
     """Measure one run folder's reward alignment; print, write JSON and the figure."""
     parser = argparse.ArgumentParser(prog='csil-ros bench reward-alignment',
@@ -278,7 +318,7 @@ def main(argv=None) -> int:
                         help='a reference-loop run folder (config.yaml, checkpoint.pt)')
     parser.add_argument('--episodes', type=int, default=30, help='episodes per behaviour')
     parser.add_argument('--noise', nargs='*', type=float, default=[0.1, 0.3],
-                        help='stds of the Gaussian noise added to pi_BC mean (unit action)')
+                        help='stds of the Gaussian noise added to pi_BC mode (unit action)')
     parser.add_argument('--out', default='',
                         help='output folder (default: <run>/reward_alignment)')
     parser.add_argument('--json', action='store_true')
@@ -287,9 +327,9 @@ def main(argv=None) -> int:
         parser.error('--episodes must be >= 2 and every --noise std > 0')
     run_dir = Path(args.run)
     out_dir = Path(args.out) if args.out else run_dir / 'reward_alignment'
-    out_dir.mkdir(parents=True, exist_ok=True)
     try:
         report = measure(run_dir, args.episodes, args.noise)
+        out_dir.mkdir(parents=True, exist_ok=True)
     except (OSError, ValueError) as error:
         print(f'csil-ros bench reward-alignment: {error}', file=sys.stderr)
         return 2
@@ -298,14 +338,13 @@ def main(argv=None) -> int:
     for name, values in report['behaviours'].items():
         returns = ', '.join(f'{m} {v:.1f}' for m, v in values['coherent_return_mean'].items())
         fit = ', '.join(f'{key} {value:.3f}' for key, value in values['bc_fit'].items())
-        within = ', '.join(f'{m} ' + ' '.join(f'{k} {_fmt(v)}' for k, v in stats.items())
+        within = ', '.join(f'{m} {_statistics(stats)}'
                            for m, stats in values['alignment'].items())
         print(f'{name}: score {values["score_mean"]:.2f}, coherent return {returns}; '
               f'pi_BC per step (medians): {fit}; within: {within}')
     for model, stats in report['alignment'].items():
-        print(f'reward {model}: ' + '; '.join(
-            f'{group} Spearman {_fmt(v["spearman"])}'
-            + (f' AUC {_fmt(v["auc"])}' if 'auc' in v else '') for group, v in stats.items()))
+        print(f'reward {model}: ' + '; '.join(f'{group} {_statistics(v)}'
+                                              for group, v in stats.items()))
     print(out_dir / 'reward_alignment.png')
     if args.json:
         print(json.dumps({key: value for key, value in report.items() if key != 'episodes'}))

@@ -23,8 +23,8 @@ aggregate name them, so a variant's results are never read as the defaults'.
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
 runs can be looked at while they go; such cells list `unfinished_seeds`. Reference-loop runs
 that were stopped and resumed in online collection (the resume starts a fresh episode, so the
-run is not the uninterrupted one) are listed per cell in `resumed_seeds` with their steps, and
-counted in results.md and the figures' legends.
+run is not the uninterrupted one) are listed per cell in `resumed_seeds` ({seed, at_steps}),
+counted in results.md and in the learning-curve figures' legends.
 
 A run whose learner diverges (a non-finite loss) does not stop the grid, in either transport
 (through the node suite the learner node leaves learner/diverged.json and exits 1): its
@@ -148,7 +148,7 @@ def experiment_sections(task: str, overrides: list) -> dict:
 
 def run_ros(task, method, demos, seed, env_steps, run_dir: Path, overrides=()):
     """
-    Run one cell through the node suite; return its evaluation rows.
+    Run one cell through the node suite; return its evaluation rows and resumes (load_rows).
 
     The runner's settings (timeouts, domain) come from the experiment file's own section, as
     `csil-ros experiment` takes them. A learner that diverged leaves its diverged.json and
@@ -247,29 +247,23 @@ def finished(run_dir: Path, kind: str) -> bool:
     return True
 
 
-def resumed_steps(run_dir: Path) -> list:
-    """Return the env steps at which a reference-loop run was resumed (none recorded: [])."""
-    for name in ('metrics.json', 'progress.json'):
-        if (run_dir / name).is_file():
-            return json.loads((run_dir / name).read_text()).get('resumed_at_steps', [])
-    return []
-
-
-def load_rows(run_dir: Path, name: str = 'metrics.json') -> list:
+def load_rows(run_dir: Path, name: str = 'metrics.json') -> tuple:
     """
-    Return a run's evaluation rows, BC's level first (env_steps 0).
+    Return a run's evaluation rows, BC's level first (env_steps 0), and its resume steps.
 
     name: metrics.json (a finished run) or progress.json (the reference loop's evaluations so
     far). The experiment runner's first evaluation is BC's; the reference loop keeps BC's level
-    apart ('bc'), so it is put in front.
+    apart ('bc'), so it is put in front. The resume steps are the env steps at which a
+    reference-loop run was resumed in online collection ([] for none, or none recorded).
     """
     metrics = json.loads((run_dir / name).read_text())
-    rows = metrics['evaluations']
+    rows, resumed = metrics['evaluations'], metrics.get('resumed_at_steps', [])
     if rows and rows[0]['env_steps'] == 0:
-        return rows
+        return rows, resumed
     bc = metrics['bc']
     return [{'env_steps': 0, 'eval_success_rate': bc['success_rate'],
-             'eval_return_mean': bc['return_mean'], 'eval_return_std': bc['return_std']}] + rows
+             'eval_return_mean': bc['return_mean'], 'eval_return_std': bc['return_std']}
+            ] + rows, resumed
 
 
 def wall_per_100k_env_steps(rows: list):
@@ -350,7 +344,7 @@ def run_grid(args) -> dict:
         for demos in args.demos:
             cells = {}
             for label, method, kind in runs:
-                curves, walls, unfinished, resumed = {}, [], [], {}
+                curves, walls, unfinished, resumed = {}, [], [], []
                 overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
                 for seed in args.seeds:
                     run_dir = results / task / f'd{demos}' / label / f's{seed}'
@@ -360,24 +354,24 @@ def run_grid(args) -> dict:
                             {**where, **json.loads((run_dir / DIVERGED).read_text())})
                         continue
                     if finished(run_dir, kind):
-                        rows = load_rows(run_dir)
+                        rows, resumes = load_rows(run_dir)
                     elif args.no_run:
                         if not (run_dir / 'progress.json').is_file():
                             continue
-                        rows = load_rows(run_dir, 'progress.json')
+                        rows, resumes = load_rows(run_dir, 'progress.json')
                         unfinished.append(seed)
                     else:
                         print(f'running {task} d{demos} {label} seed {seed} ...', flush=True)
                         try:
-                            rows = runner(task, method, demos, seed, args.env_steps, run_dir,
-                                          overrides)
+                            rows, resumes = runner(task, method, demos, seed, args.env_steps,
+                                                   run_dir, overrides)
                         except FloatingPointError as error:
                             aggregate['diverged'].append(record_divergence(run_dir, where,
                                                                            error))
                             continue
                     curves[seed] = [(row['env_steps'], score(row)) for row in rows]
-                    if resumed_steps(run_dir):
-                        resumed[seed] = resumed_steps(run_dir)
+                    if resumes:
+                        resumed.append({'seed': seed, 'at_steps': resumes})
                     walls.append(wall_per_100k_env_steps(rows))
                 if not curves:
                     continue

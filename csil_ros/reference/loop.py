@@ -124,7 +124,7 @@ class ReferenceRun:
         self.next_phase = 'bc'  # then 'critic_pretrain' (coherent methods), then 'online'
         # Steps at which online collection was resumed: a resume starts a fresh episode, so the
         # run is not the uninterrupted one; the aggregates say which seeds were resumed.
-        self.resumed_at = []
+        self.resumed_at, self._restored_online = [], False
 
     def _explore(self, obs):
         scale = self.config.exploration_scale
@@ -201,8 +201,10 @@ class ReferenceRun:
         SIGINT or SIGTERM stops it after the current step with a checkpoint (RunStopped).
         """
         cfg, start = self.config, time.time() - self.wall_offset
-        if 0 < self.env_steps < cfg.env_steps:
+        if self._restored_online and self.env_steps < cfg.env_steps:
             self.resumed_at.append(self.env_steps)
+            self._write_progress()  # a stop before the next evaluation keeps it too
+        self._restored_online = False
         obs, _ = self.env.reset(seed=cfg.seed * 1000 + 500_000 + self.env_steps)
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, desc=f'{cfg.method} online',
                    unit='step', disable=not self.progress, mininterval=1.0)
@@ -280,6 +282,7 @@ class ReferenceRun:
         # Checkpoints from before phase checkpoints were written only after pretraining.
         self.next_phase = loop.get('next_phase', 'online')
         self.resumed_at = json.loads(loop.get('resumed_at', '[]'))  # older: none recorded
+        self._restored_online = self.next_phase == 'online' and self.env_steps > 0
         self._write_progress()  # a run started before progress.json existed gets one here
 
     def finish(self) -> dict:
