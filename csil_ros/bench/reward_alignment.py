@@ -96,15 +96,16 @@ def behaviours(learner, finetuned: bool, expert, noise_stds, seed: int) -> dict:
             generator.manual_seed(seed * 1_000_003 + episode_seed)
         return reset
 
+    def distribution(net, obs):
+        return net(torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device))
+
     @torch.no_grad()  # flow-matching modes integrate the velocity network: no graph
     def mode(net, obs):
-        obs = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device)
-        return net(obs).mode().cpu().numpy()
+        return distribution(net, obs).mode().cpu().numpy()
 
     @torch.no_grad()
     def sample(obs):
-        obs = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=device)
-        return learner.nets.reference(obs).rsample(generator).cpu().numpy()
+        return distribution(learner.nets.reference, obs).rsample(generator).cpu().numpy()
 
     def noisy(name, std):
         return lambda obs: np.clip(mode(learner.nets.reference, obs)

@@ -52,7 +52,7 @@ import json
 from pathlib import Path
 import sys
 
-from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell
+from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell, seed_notes
 from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
@@ -299,9 +299,7 @@ def results_table(cells: list, diverged: list = (), overrides: list = ()) -> str
     lines += ['| task | demos | method | seeds | BC | final median (IQR) | at steps | '
               'highest 25th pct | wall per 100k steps |', '|' + ' --- |' * 9]
     for cell in cells:
-        notes = [f'{len(cell[key])} {word}' for key, word in (
-            ('unfinished_seeds', 'unfinished'), ('resumed_seeds', 'resumed'))
-            if cell.get(key)]
+        notes = seed_notes(cell)
         seeds = f'{len(cell["seeds"])}' + (f' ({", ".join(notes)})' if notes else '')
         wall = cell['wall_s_per_100k_env_steps']
         lines.append(

@@ -10,6 +10,12 @@ matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+def seed_notes(cell: dict) -> list:
+    """Return what a cell's seed count must say: how many are unfinished and resumed."""
+    counted = (('unfinished_seeds', 'unfinished'), ('resumed_seeds', 'resumed'))
+    return [f'{len(cell[key])} {word}' for key, word in counted if cell.get(key)]
+
+
 def label_axes(ax, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
     """Label, grid and legend ``ax``; a variant's overrides go below the title."""
     ax.set_xlabel(xlabel)
@@ -42,10 +48,7 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict, overrides=()) -> N
     bc_levels = defaultdict(list)
     for label, cell in cells.items():
         steps = cell['env_steps']
-        count = ', '.join([f'n={len(cell["seeds"])}'] + [
-            f'{len(cell[key])} {word}' for key, word in (('unfinished_seeds', 'unfinished'),
-                                                         ('resumed_seeds', 'resumed'))
-            if cell.get(key)])
+        count = ', '.join([f'n={len(cell["seeds"])}'] + seed_notes(cell))
         line, = ax.plot(steps, cell['median'], marker='o', markersize=3,
                         label=f'{label} ({count})')
         ax.fill_between(steps, cell['q25'], cell['q75'], color=line.get_color(), alpha=0.2)
