@@ -21,7 +21,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = domain_id('experiment')
 TINY = {
-    'learner': {'bc': {'steps': 300}, 'critic_pretrain': {'steps': 200},
+    'learner': {'policy': {'hidden_sizes': [32, 32], 'num_features': 32},
+                'critic': {'hidden_size': 32},
+                'bc': {'steps': 300, 'batch_size': 64},
+                'critic_pretrain': {'steps': 200, 'batch_size': 64},
+                'replay': {'online_batch_size': 64, 'demo_batch_size': 64},
                 'min_online_transitions': 200, 'publish_every_updates': 50,
                 'checkpoint_every_updates': 200},
     'policy': {'max_env_steps': 600, 'eval_every_steps': 300, 'eval_episodes': 2},

@@ -24,7 +24,12 @@ import pytest
 
 TINY = ['--set', 'learner.bc.steps=100', '--set', 'learner.critic_pretrain.steps=100',
         '--set', 'learner.min_online_transitions=200', '--set', 'policy.eval_every_steps=200',
-        '--set', 'policy.eval_episodes=2']
+        '--set', 'policy.eval_episodes=2',
+        '--set', 'learner.bc.batch_size=64', '--set', 'learner.critic_pretrain.batch_size=64',
+        '--set', 'learner.replay.online_batch_size=64',
+        '--set', 'learner.replay.demo_batch_size=64',
+        '--set', 'learner.policy.hidden_sizes=[32, 32]',
+        '--set', 'learner.policy.num_features=32', '--set', 'learner.critic.hidden_size=32']
 
 
 def test_cell_summary_quartiles():
