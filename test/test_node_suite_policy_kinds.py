@@ -30,8 +30,7 @@ CLIPPED = {'flow_mlp': 10.0}  # kind -> finetune.reward_grad_clip
 PRETRAIN_STEPS = 30
 COLLECTED, EVAL_BLOCKS, EPISODE_STEPS = 300, 2, 100  # push episodes are 100 steps
 TINY = {
-    'learner': {'critic': {'hidden_size': 32},
-                'bc': {'steps': PRETRAIN_STEPS, 'batch_size': 64},
+    'learner': {'bc': {'steps': PRETRAIN_STEPS, 'batch_size': 64},
                 'critic_pretrain': {'steps': PRETRAIN_STEPS, 'batch_size': 64},
                 'replay': {'online_batch_size': 64, 'demo_batch_size': 64},
                 'min_online_transitions': 100, 'updates_per_transition': 0.25,
@@ -43,8 +42,7 @@ ACTIVE = re.compile(r'weights version (\d+) \(learner step (\d+)\) active')
 
 
 def _params_file(tmp_path, kind):
-    learner = {**TINY['learner'],
-               'policy': {'kind': kind, 'hidden_sizes': [32, 32], 'num_features': 32}}
+    learner = {**TINY['learner'], 'policy': {'kind': kind}}
     if kind in CLIPPED:
         learner['finetune'] = {'reward_grad_clip': CLIPPED[kind]}
     return write_changed(REPO / 'config' / 'experiment_push.yaml', {**TINY, 'learner': learner},
