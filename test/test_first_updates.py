@@ -3,14 +3,7 @@
 import json
 
 from csil_ros.bench.first_updates import main
-
-TINY = ['--set', 'learner.bc.steps=100', '--set', 'learner.critic_pretrain.steps=100',
-        '--set', 'learner.min_online_transitions=200', '--set', 'policy.eval_episodes=2',
-        '--set', 'learner.bc.batch_size=64', '--set', 'learner.critic_pretrain.batch_size=64',
-        '--set', 'learner.replay.online_batch_size=64',
-        '--set', 'learner.replay.demo_batch_size=64',
-        '--set', 'learner.policy.hidden_sizes=[32, 32]',
-        '--set', 'learner.policy.num_features=32', '--set', 'learner.critic.hidden_size=32']
+from tiny_runs import TINY_PUSH_RUN as TINY
 
 
 def test_first_updates_per_warmup_from_one_kept_start_state(tmp_path, capsys):

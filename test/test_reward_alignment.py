@@ -7,14 +7,7 @@ import json
 from csil_ros.bench import reward_alignment, sample_efficiency
 import numpy as np
 import pytest
-
-TINY = ['--set', 'learner.bc.steps=100', '--set', 'learner.critic_pretrain.steps=100',
-        '--set', 'learner.min_online_transitions=200', '--set', 'policy.eval_episodes=2',
-        '--set', 'learner.bc.batch_size=64', '--set', 'learner.critic_pretrain.batch_size=64',
-        '--set', 'learner.replay.online_batch_size=64',
-        '--set', 'learner.replay.demo_batch_size=64',
-        '--set', 'learner.policy.hidden_sizes=[32, 32]',
-        '--set', 'learner.policy.num_features=32', '--set', 'learner.critic.hidden_size=32']
+from tiny_runs import TINY_PUSH_RUN as TINY
 
 
 def test_ranks_spearman_and_auc():

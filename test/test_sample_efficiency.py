@@ -21,15 +21,9 @@ from csil_ros.core.serialization import policy_to_bytes
 from domains import domain_id
 import numpy as np
 import pytest
+from tiny_runs import TINY_PUSH_RUN
 
-TINY = ['--set', 'learner.bc.steps=100', '--set', 'learner.critic_pretrain.steps=100',
-        '--set', 'learner.min_online_transitions=200', '--set', 'policy.eval_every_steps=200',
-        '--set', 'policy.eval_episodes=2',
-        '--set', 'learner.bc.batch_size=64', '--set', 'learner.critic_pretrain.batch_size=64',
-        '--set', 'learner.replay.online_batch_size=64',
-        '--set', 'learner.replay.demo_batch_size=64',
-        '--set', 'learner.policy.hidden_sizes=[32, 32]',
-        '--set', 'learner.policy.num_features=32', '--set', 'learner.critic.hidden_size=32']
+TINY = TINY_PUSH_RUN + ['--set', 'policy.eval_every_steps=200']
 
 
 def test_cell_summary_quartiles():
