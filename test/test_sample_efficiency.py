@@ -256,3 +256,56 @@ def test_no_run_plots_final_scores_by_demonstration_count(tiny_grid, tmp_path, c
     cells = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['cells']
     assert [cell['demos'] for cell in cells] == [1, 10]
     assert (tmp_path / 'push_by_demos.png').stat().st_size > 10_000
+
+
+def _aggregate_of(tiny_grid, folder, seed, capsys):
+    """Return the aggregate.json path of a copy of the module's grid that keeps one seed."""
+    _copy_of(tiny_grid, folder)
+    shutil.rmtree(folder / 'push' / 'd10' / 'csil' / f's{1 - seed}')
+    assert main(_tiny_args(folder, str(seed)) + ['--no-run']) == 0
+    capsys.readouterr()
+    return folder / 'aggregate.json'
+
+
+def _cell_of(capsys):
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])['cells'][0]
+
+
+def test_merge_summarises_a_cell_over_the_seeds_of_two_batches(tiny_grid, tmp_path, capsys):
+    """Seed 0 here and seed 1 from another batch's aggregate give the two-seed grid's cell."""
+    whole = json.loads((tiny_grid[0] / 'aggregate.json').read_text())['cells'][0]
+    earlier = _aggregate_of(tiny_grid, tmp_path / 'earlier', 1, capsys)
+    here = tmp_path / 'here'
+    _aggregate_of(tiny_grid, here, 0, capsys)
+    assert main(_tiny_args(here, '0') + ['--no-run', '--merge', str(earlier)]) == 0
+    cell = _cell_of(capsys)
+    assert cell['seeds'] == [0, 1] and cell['merged_seeds'] == [1]
+    for key in ('env_steps', 'median', 'q25', 'q75', 'final_median', 'highest_q25'):
+        assert cell[key] == whole[key], key
+    assert cell['per_seed']['1']['source'] == str(earlier)
+    # An aggregate from before per-seed scores were kept still gives its one-seed cells.
+    old = json.loads(earlier.read_text())
+    del old['cells'][0]['per_seed']
+    earlier.write_text(json.dumps(old))
+    assert main(_tiny_args(here, '0') + ['--no-run', '--merge', str(earlier)]) == 0
+    assert _cell_of(capsys)['median'] == whole['median']
+
+
+def test_merge_refuses_what_it_cannot_split_or_tell_apart(tiny_grid, tmp_path, capsys):
+    """A multi-seed cell without per-seed scores, a seed in both, other overrides: exit 2."""
+    earlier = _aggregate_of(tiny_grid, tmp_path / 'earlier', 1, capsys)
+    here = tmp_path / 'here'
+    _copy_of(tiny_grid, here)
+    assert main(_tiny_args(here, '0', '1') + ['--no-run', '--merge', str(earlier)]) == 2
+    assert 'seeds [1] are both in' in capsys.readouterr().err
+    old = json.loads((tiny_grid[0] / 'aggregate.json').read_text())
+    del old['cells'][0]['per_seed']
+    (tmp_path / 'old.json').write_text(json.dumps(old))
+    assert main(_tiny_args(here, '0') + ['--no-run', '--merge', str(tmp_path / 'old.json')]) == 2
+    assert 'cannot be merged one by one' in capsys.readouterr().err
+    other = json.loads(earlier.read_text())
+    other['overrides'] = ['learner.finetune.beta=0.1']
+    (tmp_path / 'other.json').write_text(json.dumps(other))
+    assert main(_tiny_args(here, '0') + ['--no-run', '--merge', str(tmp_path / 'other.json')]
+                ) == 2
+    assert 'only runs of one setting can be merged' in capsys.readouterr().err

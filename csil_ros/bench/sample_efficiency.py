@@ -8,7 +8,7 @@ summary.json says complete) is never rerun, so the command can be stopped and re
 will; results go to one folder:
 
     <results>/<task>/d<demos>/<label>/s<seed>/   one run folder each
-    <results>/aggregate.json                     every cell's curves and summary figures
+    <results>/aggregate.json                     every cell's curves, summary and per-seed scores
     <results>/results.md                         the table of final scores per task and demos
     <results>/<task>_d<demos>.png                learning curves: median and quartiles per label
     <results>/<task>_by_demos.png                final scores by demonstration count (2 or more)
@@ -18,6 +18,11 @@ A folder holds runs of one setting: its first run records the overrides that cha
 learns (all but the runner's own `experiment.*` and `learner.policy.kind`, which names the
 run's folder instead), a run with others is refused, and the figures, results.md and the
 aggregate name them, so a variant's results are never read as the defaults'.
+
+`--merge AGGREGATE ...` adds the seeds of earlier batches' aggregate.json files (their
+`per_seed` scores) to this folder's cells, so a cell whose seeds were run in several sessions is
+summarised and plotted over all of them (`sample_efficiency_merge`); the cell lists them as
+`merged_seeds`.
 
 `--no-run` runs nothing and aggregates what is there: finished runs, and for unfinished
 reference-loop runs the evaluations so far (their progress.json), so hours-long locomotion
@@ -52,6 +57,7 @@ import json
 from pathlib import Path
 import sys
 
+from csil_ros.bench.sample_efficiency_merge import load_merged, MergeError
 from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell, seed_notes
 from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
@@ -328,63 +334,99 @@ def record_divergence(run_dir: Path, where: dict, error: FloatingPointError) -> 
     return {**where, **record}
 
 
+def run_cell(args, runner, results: Path, where: dict, kind: str, overrides: list,
+             aggregate: dict) -> tuple:
+    """
+    Run (or read) one cell's seeds in results; return ({seed: record}, unfinished seeds).
+
+    A record is what `sample_efficiency_merge.seed_records` reads back from an aggregate: the
+    seed's scores, its wall per 100k steps and the steps it was resumed at.
+    """
+    score = normaliser(where['task'])
+    records, unfinished = {}, []
+    for seed in args.seeds:
+        run_dir = results / where['task'] / f'd{where["demos"]}' / where['label'] / f's{seed}'
+        here = {**where, 'seed': seed}
+        if (run_dir / DIVERGED).is_file():
+            aggregate['diverged'].append({**here, **json.loads((run_dir / DIVERGED).read_text())})
+            continue
+        if finished(run_dir, kind):
+            rows, resumes = load_rows(run_dir)
+        elif args.no_run:
+            if not (run_dir / 'progress.json').is_file():
+                continue
+            rows, resumes = load_rows(run_dir, 'progress.json')
+            unfinished.append(seed)
+        else:
+            print(f'running {where["task"]} d{where["demos"]} {where["label"]} seed {seed} ...',
+                  flush=True)
+            try:
+                rows, resumes = runner(where['task'], where['method'], where['demos'], seed,
+                                       args.env_steps, run_dir, overrides)
+            except FloatingPointError as error:
+                aggregate['diverged'].append(record_divergence(run_dir, here, error))
+                continue
+        records[seed] = {'scores': [(row['env_steps'], score(row)) for row in rows],
+                         'wall_s_per_100k_env_steps': wall_per_100k_env_steps(rows),
+                         'resumed_at_steps': resumes, 'source': str(results)}
+    return records, unfinished
+
+
+def summarise_cell(records: dict, kind: str, unfinished: list, merged_seeds: list) -> dict:
+    """Return one cell of the aggregate from its seeds' records (this folder's and merged)."""
+    known = [r['wall_s_per_100k_env_steps'] for r in records.values()
+             if r['wall_s_per_100k_env_steps'] is not None]
+    return {'policy_kind': kind,
+            **cell_summary({seed: r['scores'] for seed, r in records.items()}),
+            'unfinished_seeds': unfinished,
+            'resumed_seeds': [{'seed': seed, 'at_steps': r['resumed_at_steps']}
+                              for seed, r in sorted(records.items()) if r['resumed_at_steps']],
+            'merged_seeds': merged_seeds,
+            'wall_s_per_100k_env_steps': float(np.median(known)) if known else None,
+            'per_seed': {str(seed): {'scores': r['scores'],
+                                     'wall_s_per_100k_env_steps': r['wall_s_per_100k_env_steps'],
+                                     'source': r['source']}
+                         for seed, r in sorted(records.items())}}
+
+
 def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
     runner = run_ros if args.transport == 'ros' else run_reference
     settings = record_settings(results, learning_overrides(args.overrides), args.no_run)
     aggregate = {'transport': args.transport, 'overrides': settings, 'cells': [],
-                 'diverged': []}
-    for task in args.tasks:
-        score = normaliser(task)
-        learner = experiment_sections(task, args.overrides)['learner']
-        runs = grid_runs(args.methods, args.policy_kinds, learner)
+                 'diverged': [], 'merged_from': [str(path) for path in args.merge]}
+    plans = {task: grid_runs(args.methods, args.policy_kinds,
+                             experiment_sections(task, args.overrides)['learner'])
+             for task in args.tasks}
+    wanted = {(task, demos, label) for task, runs in plans.items() for demos in args.demos
+              for label, _, _ in runs}
+    earlier = load_merged(args.merge, args.transport, settings, wanted.__contains__)
+    for task, runs in plans.items():
         for demos in args.demos:
             cells = {}
             for label, method, kind in runs:
-                curves, walls, unfinished, resumed = {}, [], [], []
-                overrides = [*args.overrides, ('learner', 'policy.kind', kind)]
-                for seed in args.seeds:
-                    run_dir = results / task / f'd{demos}' / label / f's{seed}'
-                    where = {'task': task, 'demos': demos, 'label': label, 'seed': seed}
-                    if (run_dir / DIVERGED).is_file():
-                        aggregate['diverged'].append(
-                            {**where, **json.loads((run_dir / DIVERGED).read_text())})
-                        continue
-                    if finished(run_dir, kind):
-                        rows, resumes = load_rows(run_dir)
-                    elif args.no_run:
-                        if not (run_dir / 'progress.json').is_file():
-                            continue
-                        rows, resumes = load_rows(run_dir, 'progress.json')
-                        unfinished.append(seed)
-                    else:
-                        print(f'running {task} d{demos} {label} seed {seed} ...', flush=True)
-                        try:
-                            rows, resumes = runner(task, method, demos, seed, args.env_steps,
-                                                   run_dir, overrides)
-                        except FloatingPointError as error:
-                            aggregate['diverged'].append(record_divergence(run_dir, where,
-                                                                           error))
-                            continue
-                    curves[seed] = [(row['env_steps'], score(row)) for row in rows]
-                    if resumes:
-                        resumed.append({'seed': seed, 'at_steps': resumes})
-                    walls.append(wall_per_100k_env_steps(rows))
-                if not curves:
+                where = {'task': task, 'demos': demos, 'label': label, 'method': method}
+                records, unfinished = run_cell(
+                    args, runner, results, where, kind,
+                    [*args.overrides, ('learner', 'policy.kind', kind)], aggregate)
+                merged = earlier.get((task, demos, label), {})
+                both = sorted(set(records) & set(merged))
+                if both:
+                    raise MergeError(f'{task} d{demos} {label}: seeds {both} are both in '
+                                     f'{results} and in --merge {merged[both[0]]["source"]}')
+                records.update(merged)
+                if not records:
                     continue
-                known = [wall for wall in walls if wall is not None]
-                cell = cells[label] = {
-                    'policy_kind': kind, **cell_summary(curves), 'unfinished_seeds': unfinished,
-                    'resumed_seeds': resumed,
-                    'wall_s_per_100k_env_steps': float(np.median(known)) if known else None}
+                cell = cells[label] = summarise_cell(records, kind, unfinished, sorted(merged))
                 aggregate['cells'].append({'task': task, 'demos': demos, 'method': method,
                                            'label': label, **cell})
+                wall = cell['wall_s_per_100k_env_steps']
                 print(f'{task} d{demos} {label}: BC {cell["bc_median"]:.2f} -> final median '
                       f'{cell["final_median"]:.2f} (IQR {cell["final_q25"]:.2f}-'
                       f'{cell["final_q75"]:.2f}), highest 25th pct {cell["highest_q25"]:.2f}'
-                      + (f', {cell["wall_s_per_100k_env_steps"] / 3600:.2f} h per 100k steps'
-                         if known else '')
+                      + (f', {wall / 3600:.2f} h per 100k steps' if wall is not None else '')
+                      + (f', seeds {sorted(merged)} merged' if merged else '')
                       + (f', seeds {unfinished} unfinished' if unfinished else ''), flush=True)
             if cells:
                 plot_cell(results / f'{task}_d{demos}.png', task, demos, cells, settings)
@@ -419,6 +461,9 @@ def main(argv=None) -> int:
                         help='run nothing: aggregate and plot the finished runs and the '
                         'evaluations so far of unfinished ones (their seeds are listed as '
                         'unfinished_seeds; a cell is cut to the steps all its seeds reached)')
+    parser.add_argument('--merge', nargs='+', default=[], type=Path, metavar='AGGREGATE',
+                        help="earlier batches' aggregate.json files (e.g. under "
+                        "csil_ros/docs/): their seeds join the cells of this folder's runs")
     parser.add_argument('--json', action='store_true')
     args = parser.parse_args(argv)
     try:
@@ -426,7 +471,7 @@ def main(argv=None) -> int:
     except RunStopped as stopped:
         print(f'csil-ros bench sample-efficiency: {stopped}', file=sys.stderr)
         return stopped.exit_code
-    except SettingsMismatch as mismatch:
+    except (SettingsMismatch, MergeError) as mismatch:
         print(f'csil-ros bench sample-efficiency: {mismatch}', file=sys.stderr)
         return 2
     results = Path(args.results)

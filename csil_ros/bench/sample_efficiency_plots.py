@@ -11,8 +11,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 
 def seed_notes(cell: dict) -> list:
-    """Return what a cell's seed count must say: how many are unfinished and resumed."""
-    counted = (('unfinished_seeds', 'unfinished'), ('resumed_seeds', 'resumed'))
+    """Return what a cell's seed count must say: how many are unfinished, resumed, merged."""
+    counted = (('unfinished_seeds', 'unfinished'), ('resumed_seeds', 'resumed'),
+               ('merged_seeds', 'from earlier batches'))
     return [f'{len(cell[key])} {word}' for key, word in counted if cell.get(key)]
 
 
