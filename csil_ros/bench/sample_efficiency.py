@@ -389,6 +389,14 @@ def summarise_cell(records: dict, kind: str, unfinished: list, merged_seeds: lis
                          for seed, r in sorted(records.items())}}
 
 
+def refuse_seeds_in_both(where: dict, seeds, merged: dict, results: Path) -> None:
+    """Raise MergeError if a seed of this folder's cell is also one merged from elsewhere."""
+    both = sorted(set(seeds) & set(merged))
+    if both:
+        raise MergeError(f'{where["task"]} d{where["demos"]} {where["label"]}: seeds {both} are '
+                         f'both in {results} and in --merge {merged[both[0]]["source"]}')
+
+
 def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
@@ -407,14 +415,13 @@ def run_grid(args) -> dict:
             cells = {}
             for label, method, kind in runs:
                 where = {'task': task, 'demos': demos, 'label': label, 'method': method}
+                merged = earlier.get((task, demos, label), {})
+                if not args.no_run:  # refused before running, not after
+                    refuse_seeds_in_both(where, args.seeds, merged, results)
                 records, unfinished = run_cell(
                     args, runner, results, where, kind,
                     [*args.overrides, ('learner', 'policy.kind', kind)], aggregate)
-                merged = earlier.get((task, demos, label), {})
-                both = sorted(set(records) & set(merged))
-                if both:
-                    raise MergeError(f'{task} d{demos} {label}: seeds {both} are both in '
-                                     f'{results} and in --merge {merged[both[0]]["source"]}')
+                refuse_seeds_in_both(where, records, merged, results)
                 records.update(merged)
                 if not records:
                     continue
