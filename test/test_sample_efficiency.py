@@ -298,8 +298,11 @@ def test_merge_refuses_what_it_cannot_split_or_tell_apart(tiny_grid, tmp_path, c
     _copy_of(tiny_grid, here)
     assert main(_tiny_args(here, '0', '1') + ['--no-run', '--merge', str(earlier)]) == 2
     assert 'seeds [1] are both in' in capsys.readouterr().err
-    assert main(_tiny_args(here, '0', '1') + ['--merge', str(earlier)]) == 2  # runs nothing
+    # Asked to run seed 1 (not in this folder) while merging it: refused before running it.
+    shutil.rmtree(here / 'push' / 'd10' / 'csil' / 's1')
+    assert main(_tiny_args(here, '0', '1') + ['--merge', str(earlier)]) == 2
     assert 'running' not in capsys.readouterr().out
+    assert not (here / 'push' / 'd10' / 'csil' / 's1').exists()
     old = json.loads((tiny_grid[0] / 'aggregate.json').read_text())
     del old['cells'][0]['per_seed']
     (tmp_path / 'old.json').write_text(json.dumps(old))

@@ -57,7 +57,7 @@ import json
 from pathlib import Path
 import sys
 
-from csil_ros.bench.sample_efficiency_merge import load_merged, MergeError
+from csil_ros.bench.sample_efficiency_merge import load_merged, MergeError, seed_record
 from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell, seed_notes
 from csil_ros.contract.schema import load_contract
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
@@ -339,8 +339,8 @@ def run_cell(args, runner, results: Path, where: dict, kind: str, overrides: lis
     """
     Run (or read) one cell's seeds in results; return ({seed: record}, unfinished seeds).
 
-    A record is what `sample_efficiency_merge.seed_records` reads back from an aggregate: the
-    seed's scores, its wall per 100k steps and the steps it was resumed at.
+    A record (`sample_efficiency_merge.seed_record`) is what `seed_records` reads back from an
+    aggregate: the seed's scores, its wall per 100k steps and the steps it was resumed at.
     """
     score = normaliser(where['task'])
     records, unfinished = {}, []
@@ -366,9 +366,8 @@ def run_cell(args, runner, results: Path, where: dict, kind: str, overrides: lis
             except FloatingPointError as error:
                 aggregate['diverged'].append(record_divergence(run_dir, here, error))
                 continue
-        records[seed] = {'scores': [(row['env_steps'], score(row)) for row in rows],
-                         'wall_s_per_100k_env_steps': wall_per_100k_env_steps(rows),
-                         'resumed_at_steps': resumes, 'source': str(results)}
+        records[seed] = seed_record([(row['env_steps'], score(row)) for row in rows],
+                                    wall_per_100k_env_steps(rows), resumes, str(results))
     return records, unfinished
 
 

@@ -22,18 +22,19 @@ def cell_key(cell: dict) -> tuple:
     return cell['task'], cell['demos'], cell['label']
 
 
-def seed_records(cell: dict, source: str) -> dict:
-    """
-    Return {seed: record} of one aggregate cell; a record has the seed's scores and wall.
+def seed_record(scores, wall_s_per_100k_env_steps, resumed_at_steps, source: str) -> dict:
+    """Return one seed's record: [(env_steps, score)], its wall, resume steps, where it is."""
+    return {'scores': [tuple(point) for point in scores],
+            'wall_s_per_100k_env_steps': wall_s_per_100k_env_steps,
+            'resumed_at_steps': resumed_at_steps, 'source': source}
 
-    record: {'scores': [(env_steps, score)], 'wall_s_per_100k_env_steps': float or None,
-    'resumed_at_steps': [steps], 'source': the aggregate's path}.
-    """
+
+def seed_records(cell: dict, source: str) -> dict:
+    """Return {seed: seed_record} of one aggregate cell; source is the aggregate's path."""
     resumed = {entry['seed']: entry['at_steps'] for entry in cell.get('resumed_seeds', [])}
     if 'per_seed' in cell:
-        return {int(seed): {'scores': [tuple(point) for point in record['scores']],
-                            'wall_s_per_100k_env_steps': record['wall_s_per_100k_env_steps'],
-                            'resumed_at_steps': resumed.get(int(seed), []), 'source': source}
+        return {int(seed): seed_record(record['scores'], record['wall_s_per_100k_env_steps'],
+                                       resumed.get(int(seed), []), source)
                 for seed, record in cell['per_seed'].items()}
     if len(cell['seeds']) != 1:
         raise MergeError(
@@ -41,9 +42,8 @@ def seed_records(cell: dict, source: str) -> dict:
             'but no per-seed scores (written before they were kept): its seeds cannot be '
             'merged one by one')
     seed = cell['seeds'][0]
-    return {seed: {'scores': list(zip(cell['env_steps'], cell['median'])),
-                   'wall_s_per_100k_env_steps': cell['wall_s_per_100k_env_steps'],
-                   'resumed_at_steps': resumed.get(seed, []), 'source': source}}
+    return {seed: seed_record(zip(cell['env_steps'], cell['median']),
+                              cell['wall_s_per_100k_env_steps'], resumed.get(seed, []), source)}
 
 
 def load_merged(paths, transport: str, overrides: list, wanted) -> dict:
