@@ -13,8 +13,9 @@ import io
 import json
 import shutil
 
-from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, parse_override,
-                                              run_label, wall_per_100k_env_steps)
+from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, run_label,
+                                              wall_per_100k_env_steps)
+from csil_ros.bench.sample_efficiency_runs import parse_override
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes

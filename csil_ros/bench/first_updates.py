@@ -24,10 +24,10 @@ import json
 from pathlib import Path
 import sys
 
-from csil_ros.bench.sample_efficiency import (learning_overrides, normaliser, parse_override,
-                                              record_settings, reference_config,
-                                              SettingsMismatch)
 from csil_ros.bench.sample_efficiency_plots import plt, save_figure
+from csil_ros.bench.sample_efficiency_runs import (learning_overrides, normaliser,
+                                                   parse_override, record_settings,
+                                                   reference_config, SettingsMismatch)
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.stop_request import RunStopped
 from csil_ros.reference.loop import ReferenceRun, run

@@ -36,8 +36,8 @@ import sys
 import tempfile
 import zlib
 
-from csil_ros.bench.sample_efficiency import normaliser
 from csil_ros.bench.sample_efficiency_plots import label_axes, plt
+from csil_ros.bench.sample_efficiency_runs import normaliser
 from csil_ros.core import losses
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.reference.loop import EVAL_SEED_OFFSET, load_config, ReferenceRun
