@@ -58,6 +58,11 @@ def test_a_csil_run_is_scored_by_both_reward_models_without_touching_its_folder(
                        for v in (group['spearman'], group['spearman_per_step']))
     behaviours = report['behaviours']
     assert behaviours['expert']['score_mean'] == 1.0  # the scripted demonstrator
+    assert behaviours['expert']['outcomes'] == {'success': 3}
+    for row in json.loads((run / 'reward_alignment' / 'reward_alignment.json').read_text())[
+            'episodes']:
+        assert (row['outcome'] == 'success') == row['success']
+        assert row['outcome'] in ('success', 'reached, left', 'pushed, missed', 'puck not moved')
     assert behaviours['pi_BC mode']['bc_fit']['action_error'] < 1e-6  # it acts at the mode
     assert 0.0 < behaviours['pi_BC mode']['bc_fit']['action_std'] < 1.0
     assert behaviours['random']['bc_fit']['action_error'] > 0.1

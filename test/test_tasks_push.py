@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_bridge.tasks import DEFAULT_TASK, make_task, TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, episode_outcome, make_task, TASK_NAMES
 from sim_bridge.tasks import push
 from sim_bridge.tasks.push_expert import PushExpert
 
@@ -151,3 +151,29 @@ def test_expert_is_reproducible_from_its_seed():
             obs, *_ = env.step(actions[-1])
         runs.append(np.stack(actions))
     assert np.array_equal(runs[0], runs[1])
+
+
+def test_episode_outcomes_from_real_trajectories():
+    env = make_task('push')
+    obs, _ = env.reset(seed=3)
+    expert = PushExpert(env, rng=3)
+    trajectory, successes = [obs], []
+    for _ in range(env.max_episode_steps):
+        obs, _, _, _, info = env.step(expert.act(obs))
+        trajectory.append(obs)
+        successes.append(info['success'])
+    trajectory = np.stack(trajectory)
+    assert successes[-1]
+    assert push.episode_outcome(trajectory) == 'success'
+    # Played backwards the puck starts in the goal and ends where it was put down: pushed out.
+    assert push.episode_outcome(trajectory[::-1]) == 'reached, left'
+    # Cut before the puck first enters the goal: it moved (centimetres), it never arrived.
+    first_in_goal = 1 + successes.index(True)
+    assert push.episode_outcome(trajectory[:first_in_goal]) == 'pushed, missed'
+    still = _rollout(env, 3, [np.zeros(3)] * env.max_episode_steps)
+    assert push.episode_outcome(still) == 'puck not moved'
+    assert episode_outcome('push', {'observations': still, 'terminal': False}) == 'puck not moved'
+    assert episode_outcome('hopper', {'observations': still, 'terminal': True}) == 'fell'
+    assert episode_outcome('ant', {'observations': still, 'terminal': False}) == 'time limit'
+    with pytest.raises(ValueError, match='known tasks'):
+        episode_outcome('pusher', {'observations': still, 'terminal': False})

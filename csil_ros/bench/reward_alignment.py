@@ -24,12 +24,17 @@ no signal) with the mean coherent return of successes and failures, over all epi
 episodes of pi_BC and its perturbations only (the states finetuning starts from), and within each
 behaviour. Per behaviour also how well pi_BC fits the actions taken (median |a - mode| against
 pi_BC's median action std there): a confident pi_BC that is wrong on the demonstrator's fresh
-states penalises the demonstrator. The run is rebuilt on the CPU. Writes reward_alignment.json
-(every episode) and reward_alignment.png (coherent return against task score, per reward model) to
---out (default: <run>/reward_alignment, the only thing the run folder gains).
+states penalises the demonstrator. And how its episodes end (sim_bridge.tasks.episode_outcome:
+on push success, reached the goal and left it, pushed but missed, puck not moved; on the
+locomotion tasks fell or ran to the time limit), so a finetuned actor's change of score can be
+read as which failures it fixed or added. The run is rebuilt on the CPU. Writes
+reward_alignment.json (every episode) and reward_alignment.png (coherent return against task
+score, per reward model) to --out (default: <run>/reward_alignment, the only thing the run folder
+gains).
 """
 
 import argparse
+from collections import Counter
 import json
 from pathlib import Path
 import sys
@@ -43,7 +48,7 @@ from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.reference.loop import EVAL_SEED_OFFSET, load_config, ReferenceRun
 from csil_ros.reference.rollouts import run_episode
 import numpy as np
-from sim_bridge.tasks import make_expert
+from sim_bridge.tasks import episode_outcome, make_expert
 import torch
 from tqdm import tqdm
 
@@ -213,13 +218,13 @@ def expert_or_none(task: str, env):
         return None
 
 
-def episode_row(name, seed, episode, stats, score, models, learner) -> dict:
-    """Return one episode's task score, coherent returns and pi_BC's fit to its actions."""
+def episode_row(name, seed, episode, stats, score, models, learner, outcome: str) -> dict:
+    """Return one episode's task score and outcome, coherent returns, pi_BC's fit to it."""
     rewards = {m: step_rewards(model, learner.settings, episode) for m, model in models.items()}
     if not all(np.isfinite(r).all() for r in rewards.values()):
         raise ValueError(f'{name}, episode seed {seed}: a non-finite coherent reward')
     return {'behaviour': name, 'seed': seed, 'return': stats['return'],
-            'success': stats['success'], 'length': stats['length'],
+            'success': stats['success'], 'length': stats['length'], 'outcome': outcome,
             'score': score({'eval_return_mean': stats['return'],
                             'eval_success_rate': float(stats['success'])}),
             'coherent_return': {m: float(r.sum()) for m, r in rewards.items()},
@@ -234,6 +239,7 @@ def summarise(rows, models, success_task: bool) -> dict:
         chosen = [r for r in rows if r['behaviour'] == name]
         summary[name] = {
             'score_mean': float(np.mean([r['score'] for r in chosen])),
+            'outcomes': dict(Counter(r['outcome'] for r in chosen).most_common()),
             'coherent_return_mean': {m: float(np.mean([r['coherent_return'][m] for r in chosen]))
                                      for m in models},
             'bc_fit': {key: float(np.median([r['bc_fit'][key] for r in chosen]))
@@ -260,7 +266,8 @@ def measure(run_dir: Path, episodes: int, noise_stds) -> dict:
             for seed in range(first_seed, first_seed + episodes):
                 reset(seed)
                 episode, stats = run_episode(experiment.env, act, seed)
-                rows.append(episode_row(name, seed, episode, stats, score, models, learner))
+                rows.append(episode_row(name, seed, episode, stats, score, models, learner,
+                                        episode_outcome(config.task, episode)))
                 bar.update()
     success_task = experiment.success_task
     return {'task': config.task, 'method': config.method, 'seed': config.seed,
@@ -341,7 +348,8 @@ def main(argv=None) -> int:
         fit = ', '.join(f'{key} {value:.3f}' for key, value in values['bc_fit'].items())
         within = ', '.join(f'{m} {_statistics(stats)}'
                            for m, stats in values['alignment'].items())
-        print(f'{name}: score {values["score_mean"]:.2f}, coherent return {returns}; '
+        outcomes = ', '.join(f'{count} {kind}' for kind, count in values['outcomes'].items())
+        print(f'{name}: score {values["score_mean"]:.2f} ({outcomes}), coherent return {returns}; '
               f'pi_BC per step (medians): {fit}; within: {within}')
     for model, stats in report['alignment'].items():
         print(f'reward {model}: ' + '; '.join(f'{group} {_statistics(v)}'

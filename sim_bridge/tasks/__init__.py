@@ -8,6 +8,7 @@ gymnasium.Env whose actions are in [-1, 1] and which exposes ``action_bounds``,
 
 from pathlib import Path
 
+from sim_bridge.tasks import push
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.policy_expert import PolicyExpert
 from sim_bridge.tasks.push import PushTask
@@ -50,3 +51,18 @@ def make_expert(name: str, env):
     raise ValueError(f'no expert for task {name!r} yet (no {weights}): train one with '
                      f'`csil-ros train-expert --task {name}`, or pass a demonstration set '
                      f'(csil-ros import-demos)')
+
+
+def episode_outcome(name: str, episode: dict) -> str:
+    """
+    Return how an episode of task ``name`` ended: its failure mode, or 'success'.
+
+    ``episode`` has 'observations' (the reset one first) and 'terminal'
+    (reference/rollouts.run_episode). Push: ``push.episode_outcome``; the locomotion tasks end
+    early only when the robot falls (or leaves its healthy range): 'fell', else 'time limit'.
+    """
+    if name == 'push':
+        return push.episode_outcome(episode['observations'])
+    if name in GYM_IDS:
+        return 'fell' if episode['terminal'] else 'time limit'
+    raise ValueError(f'unknown task {name!r}; known tasks: {", ".join(TASK_NAMES)}')

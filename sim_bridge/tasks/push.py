@@ -68,6 +68,7 @@ PUCK_Y_RANGE = (-0.05, 0.05)
 PUSH_DISTANCE_RANGE = (0.06, 0.10)
 GOAL_HEADING_RANGE = (-5 * np.pi / 6, 5 * np.pi / 6)  # direction puck -> goal, from +x
 GOAL_MAX_RADIUS = 0.48  # from the base: the fingertip can still get behind the puck
+PUCK_MOVED = 0.01  # m: a puck displaced less than this over an episode was never pushed
 
 OBS_DIM = 16
 OBS_JOINT_POS = slice(0, 3)
@@ -109,6 +110,24 @@ def observation_from_state(state):
     return np.concatenate([
         joint_position, np.asarray(state['joint_velocity'], dtype=np.float64),
         fingertip, puck, goal, puck - fingertip, goal - puck]).astype(np.float32)
+
+
+def episode_outcome(observations) -> str:
+    """
+    Return how a push episode ended, from its observations (the reset one first).
+
+    'success': the puck in the goal at the last step; 'reached, left': in the goal at some
+    step and out at the last (pushed through it, or knocked out while holding); 'pushed,
+    missed': moved but never in the goal; 'puck not moved': displaced less than PUCK_MOVED.
+    """
+    observations = np.asarray(observations)
+    in_goal = np.linalg.norm(observations[:, OBS_GOAL_FROM_PUCK], axis=1) < GOAL_RADIUS
+    if in_goal[-1]:
+        return 'success'
+    if in_goal.any():
+        return 'reached, left'
+    moved = np.linalg.norm(observations[-1, OBS_PUCK] - observations[0, OBS_PUCK])
+    return 'pushed, missed' if moved >= PUCK_MOVED else 'puck not moved'
 
 
 class PushTask(gymnasium.Env):
