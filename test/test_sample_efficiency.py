@@ -15,7 +15,7 @@ import shutil
 
 from csil_ros.bench.sample_efficiency import (cell_summary, grid_runs, main, run_label,
                                               wall_per_100k_env_steps)
-from csil_ros.bench.sample_efficiency_runs import parse_override
+from csil_ros.bench.sample_efficiency_runs import parse_override, reference_config
 from csil_ros.core.config import PolicyConfig
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_to_bytes
@@ -103,6 +103,26 @@ def test_tiny_grid_runs_and_resumes(tiny_grid, tmp_path, capsys):
                           f'{cell["final_median"]:.2f} (')
     assert main(_tiny_args(tmp_path, '0', '1')) == 0
     assert 'running' not in capsys.readouterr().out
+
+
+def test_reference_transport_applies_every_learner_override_it_reads_and_refuses_the_rest(
+        tmp_path, capsys):
+    """A --set the reference loop would not apply is refused before anything runs."""
+    overrides = [('learner', 'variance_precision', 'bfloat16'),
+                 ('learner', 'replay.online_batch_size', 64),
+                 ('learner', 'min_online_transitions', 300)]
+    learner = reference_config('push', 'csil', 10, 0, 400, tmp_path / 'run', overrides).learner
+    assert learner.variance_precision == 'bfloat16'
+    assert (learner.replay.online_batch_size, learner.replay.min_online_transitions) == (64, 300)
+    assert learner.replay.demo_batch_size == 256  # the experiment file's, kept beside them
+    for ignored in ('learner.updates_per_transition=2', 'learner.seed=3'):
+        args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+                '--results', str(tmp_path / 'results'), '--set', ignored]
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert f'--set {ignored.split("=")[0]}: the reference loop does not read it' in err
+        assert '--transport ros' in err
+        assert not (tmp_path / 'results').exists()
 
 
 def test_a_folder_keeps_the_overrides_of_its_runs_and_refuses_others(tmp_path, capsys):

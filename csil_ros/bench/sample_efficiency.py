@@ -61,10 +61,11 @@ import sys
 
 from csil_ros.bench.sample_efficiency_merge import load_merged, MergeError, seed_record
 from csil_ros.bench.sample_efficiency_plots import plot_by_demos, plot_cell, seed_notes
-from csil_ros.bench.sample_efficiency_runs import (experiment_sections, learning_overrides,
-                                                   load_rows, normaliser, parse_override,
-                                                   record_settings, run_reference, run_ros,
-                                                   SettingsMismatch)
+from csil_ros.bench.sample_efficiency_runs import (check_reference_overrides,
+                                                   experiment_sections, learning_overrides,
+                                                   load_rows, normaliser, OverrideNotApplied,
+                                                   parse_override, record_settings,
+                                                   run_reference, run_ros, SettingsMismatch)
 from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
 from csil_ros.core.stop_request import RunStopped
@@ -243,6 +244,8 @@ def run_grid(args) -> dict:
     """Run (with --no-run: only read) every cell of the grid, plot each, return the aggregate."""
     results = Path(args.results)
     runner = run_ros if args.transport == 'ros' else run_reference
+    if args.transport == 'reference':  # refused before anything runs
+        check_reference_overrides(args.overrides)
     settings = record_settings(results, learning_overrides(args.overrides), args.no_run)
     aggregate = {'transport': args.transport, 'overrides': settings, 'cells': [],
                  'diverged': [], 'merged_from': [str(path) for path in args.merge]}
@@ -320,7 +323,7 @@ def main(argv=None) -> int:
     except RunStopped as stopped:
         print(f'csil-ros bench sample-efficiency: {stopped}', file=sys.stderr)
         return stopped.exit_code
-    except (SettingsMismatch, MergeError) as mismatch:
+    except (SettingsMismatch, MergeError, OverrideNotApplied) as mismatch:
         print(f'csil-ros bench sample-efficiency: {mismatch}', file=sys.stderr)
         return 2
     results = Path(args.results)

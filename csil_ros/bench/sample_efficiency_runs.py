@@ -25,10 +25,30 @@ from sim_bridge.tasks import EXPERT_DIR
 import yaml
 
 SETTINGS = 'settings.json'  # a results folder's overrides (record_settings)
+# The learner parameters of the experiment file that the reference loop reads. It does one
+# update per collected step on one torch thread, so the node's rate, publishing, checkpoint and
+# status parameters mean nothing there; method and seed are the grid's.
+REFERENCE_LEARNER_KEYS = ('bc', 'critic_pretrain', 'finetune', 'policy', 'critic', 'replay',
+                          'min_online_transitions', 'variance_precision')
 
 
 class SettingsMismatch(ValueError):
     """A run asked into a results folder made with other overrides."""
+
+
+class OverrideNotApplied(ValueError):
+    """A --set the chosen transport would not apply (refused instead of ignored)."""
+
+
+def check_reference_overrides(overrides) -> None:
+    """Raise OverrideNotApplied for --set learner.X that the reference loop does not read."""
+    ignored = sorted({f'learner.{name}' for section, name, _ in overrides if section == 'learner'
+                      and name.split('.')[0] not in REFERENCE_LEARNER_KEYS})
+    if ignored:
+        raise OverrideNotApplied(
+            f'--set {", ".join(ignored)}: the reference loop does not read it (it reads learner.'
+            f'{{{",".join(REFERENCE_LEARNER_KEYS)}}}; the grid sets method and seed); use '
+            '--transport ros for the node parameters')
 
 
 def learning_overrides(overrides) -> list:
@@ -141,10 +161,12 @@ def reference_config(task, method, demos, seed, env_steps, run_dir: Path,
 
     The bags are imported through the replay node's contract into run_dir once.
     """
+    check_reference_overrides(overrides)
     sections = experiment_sections(task, overrides)
     learner = {key: value for key, value in sections['learner'].items()
-               if key in ('bc', 'critic_pretrain', 'finetune', 'policy', 'critic')}
+               if key in REFERENCE_LEARNER_KEYS and key != 'min_online_transitions'}
     learner.update({'method': method, 'seed': seed, 'torch_threads': 1, 'replay': {
+        **learner.get('replay', {}),
         'min_online_transitions': sections['learner'].get('min_online_transitions', 10000)}})
     policy, replay = sections['policy'], sections['replay']
     run_dir.mkdir(parents=True, exist_ok=True)
