@@ -143,9 +143,10 @@ learner:
     # episode report topics of the policy nodes, for the coherent reward / return correlation in
     # TensorBoard. Default: [policy/episodes]. Read-only.
     episode_topics: [policy/episodes]
-    # HetStat variance GEMM precision: 'auto' (bf16 where native), 'float32' or 'bfloat16'.
-    # Default: auto. Read-only.
-    variance_precision: auto
+    # HetStat variance GEMM precision: 'float32' (the same numbers on every CPU), 'bfloat16' or
+    # 'auto' (bf16 where native: faster, but results then depend on the CPU's instruction set).
+    # Default: float32. Read-only.
+    variance_precision: float32
     policy:
       # 'hetstat' (stationary features, CSIL), 'mlp', 'flow' (stationary spline flow), 'flow_mlp',
       # 'flow_matching' (stationary velocity) or 'flow_matching_mlp'; forced to 'mlp' by method

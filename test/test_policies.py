@@ -1,10 +1,14 @@
 """Policy numerics: HetStat at initialisation, its fused variance, bf16 precision, activations."""
 
+import dataclasses
 import math
 
+from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, small_config
 from csil_ros.core.config import PolicyConfig
+from csil_ros.core.learning import Learner
 from csil_ros.core.policies import (build_policy, periodic_relu_activation, sin_cos_activation,
                                     triangle_activation)
+from csil_ros.core.runtime import native_bf16_matmul
 import pytest
 import torch
 
@@ -45,6 +49,18 @@ def test_bf16_variance_stays_close_to_float32():
         fast = policy(obs)
     assert torch.allclose(fast.scale, exact.scale, rtol=1e-2)
     assert (fast.log_prob(action) - exact.log_prob(action)).abs().max() < 0.05
+
+
+def test_the_learner_computes_the_variance_in_float32_unless_asked():
+    """bf16 kernels round differently per CPU instruction set; float32 runs reproduce anywhere."""
+    cpu = torch.device('cpu')
+    precisions = {'float32': torch.float32, 'bfloat16': torch.bfloat16,
+                  'auto': torch.bfloat16 if native_bf16_matmul(cpu) else torch.float32}
+    assert small_config().variance_precision == 'float32'
+    for setting, dtype in precisions.items():
+        config = dataclasses.replace(small_config(), variance_precision=setting)
+        learner = Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+        assert learner.policy.variance_dtype == dtype
 
 
 @pytest.mark.parametrize('activation', [triangle_activation, sin_cos_activation,

@@ -188,9 +188,12 @@ class LearnerConfig:
     seed: int = 0
     device: str = 'cpu'  # 'cpu', 'cuda' or 'cuda:N'; CUDA only when asked for
     torch_threads: int = 0  # 0 leaves torch's default
-    # HetStat variance GEMM precision: 'auto' uses bf16 where the hardware multiplies it
-    # natively (AMX / AVX512-BF16, Ampere+ GPUs), else float32; see test_policies.py.
-    variance_precision: str = 'auto'
+    # HetStat variance GEMM precision: 'float32', 'bfloat16', or 'auto' (bf16 where the hardware
+    # multiplies it natively: AMX / AVX512-BF16, Ampere+ GPUs). float32 by default: a run then
+    # gives the same numbers on every CPU, while bf16 kernels round differently per instruction
+    # set (push d10 seed 0 after one update: 0.45 in float32 and on the earlier hosts, 0.60 in
+    # bf16 on an AVX512-BF16 EPYC) for a 0-25 % faster update (README "Benchmarks").
+    variance_precision: str = 'float32'
 
     def __post_init__(self):
         """Validate the method and apply what it implies."""

@@ -107,8 +107,9 @@ FIELD_DOCS = {
     'replay.online_batch_size': ('online transitions per update, transitions', (1, INT_MAX)),
     'replay.demo_batch_size': ('demonstration transitions per update, transitions',
                                (1, INT_MAX)),
-    'variance_precision': ("HetStat variance GEMM precision: 'auto' (bf16 where native), "
-                           "'float32' or 'bfloat16'", None),
+    'variance_precision': ("HetStat variance GEMM precision: 'float32' (the same numbers on "
+                           "every CPU), 'bfloat16' or 'auto' (bf16 where native: faster, but "
+                           "results then depend on the CPU's instruction set)", None),
 }
 
 # name -> (default, description with unit, (low, high) or None, read-only)
