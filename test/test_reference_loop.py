@@ -39,6 +39,10 @@ def test_run_folder_holds_metrics_curve_policy_and_demos(tmp_path, method, capsy
     summary = json.loads((run_dir / 'metrics.json').read_text())
     assert summary['env_steps'] == 300 and summary['updates'] == 201
     assert summary['success_task'] and 0.0 <= summary['bc']['success_rate'] <= 1.0
+    # What the numbers depend on besides seed and settings: float32 variance by default.
+    assert summary['numerics']['hetstat_variance'] == 'float32'
+    assert summary['numerics']['torch'] == torch.__version__
+    assert summary['numerics']['device'] == 'cpu' and 'cpu' in summary['numerics']
     with open(run_dir / 'metrics.csv') as handle:
         rows = list(csv.DictReader(handle))
     assert [int(r['env_steps']) for r in rows] == [150, 300]

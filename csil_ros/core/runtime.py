@@ -1,4 +1,6 @@
-"""Where the core computes: device choice and CPU threads."""
+"""Where the core computes: device choice, CPU threads, and the host a run ran on."""
+
+import platform
 
 import torch
 
@@ -45,3 +47,28 @@ def variance_dtype(setting: str, device: torch.device) -> torch.dtype:
 def adam(params, lr: float) -> torch.optim.Optimizer:
     """Return Adam with the fused kernel (one pass over all parameters, CPU and CUDA)."""
     return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def cpu_model() -> str:
+    """Return the CPU's model name (/proc/cpuinfo on Linux, else platform's), or ''."""
+    try:
+        with open('/proc/cpuinfo') as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith('model name'):
+                    return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def host_numerics(device: torch.device, variance: torch.dtype | None) -> dict:
+    """
+    Return what a run's numbers depend on besides its seed and settings.
+
+    The same seed and settings give the same numbers on another host only with the same torch
+    build and, where the HetStat variance ran in bf16, the same CPU instruction set. variance:
+    the HetStat variance GEMM's dtype, None for the other policy kinds.
+    """
+    return {'torch': torch.__version__, 'device': str(device), 'cpu': cpu_model(),
+            'native_bf16': native_bf16_matmul(device),
+            'hetstat_variance': None if variance is None else str(variance).split('.')[-1]}

@@ -24,6 +24,7 @@ from csil_ros.core.config import (GAUSSIAN_KINDS, learner_config_from_dict, Lear
                                   METHODS)
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner, metrics_to_floats
+from csil_ros.core.runtime import host_numerics
 from csil_ros.core.stop_request import RunStopped, StopRequest
 from csil_ros.reference import results
 from csil_ros.reference.rollouts import collect_demonstrations, evaluate
@@ -294,6 +295,8 @@ class ReferenceRun:
                    'env_steps': self.env_steps, 'updates': self.learner.counters['updates'],
                    'wall_s': round(self.wall_offset, 1), 'success_task': self.success_task,
                    'bc': self.bc_level, 'final': final, 'resumed_at_steps': self.resumed_at,
+                   'numerics': host_numerics(self.learner.device, getattr(
+                       self.learner.policy, 'variance_dtype', None)),
                    'config': _jsonable(self.config)}
         if self.demo_stats:
             summary['expert_success_rate'] = float(np.mean([s['success']
