@@ -4,7 +4,7 @@ from core_fixtures import (ACTION_DIM, fill_online, OBS_DIM, random_demos, ready
                            small_config)
 from csil_ros.core.checkpoint import load_checkpoint, replace_file, save_checkpoint
 from csil_ros.core.config import (learner_config_from_dict, LearnerConfig, METHODS,
-                                  MLP_REWARD_GRAD_CLIP)
+                                  MLP_REWARD_GRAD_CLIP, PolicyConfig)
 from csil_ros.core.learning import Learner, metrics_to_floats, warmup_learning_rate
 from csil_ros.core.replay import DemonstrationReplay
 import numpy as np
@@ -77,6 +77,69 @@ def test_phases_are_explicit():
         learner.pretrain_critic(progress=False)
     learner.pretrain_policy(progress=False)
     assert learner.counters['bc_steps'] == 20
+
+
+class _StopAt(Exception):
+    pass
+
+
+def _stop_at(step):
+    """Return an on_metrics that stops its phase when the given step is logged."""
+    def on_metrics(logged, metrics):
+        if logged == step:
+            raise _StopAt()
+    return on_metrics
+
+
+def _learner_of_kind(kind):
+    config = small_config('csil')  # BC 20 steps, critic pretraining 10
+    config.policy = PolicyConfig(kind=kind, hidden_sizes=(16, 16), num_features=32,
+                                 flow_matching_steps=2)
+    return Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+
+
+def _pretrain(learner, stop_bc_at=None, stop_critic_at=None):
+    """Run (or finish) both phases, BC logged every 5 steps and the critic every 3."""
+    if learner.phase is None or learner.phase.name == 'bc':
+        learner.pretrain_policy(progress=False, log_every=5,
+                                on_metrics=stop_bc_at and _stop_at(stop_bc_at))
+        learner.start_finetuning()
+    learner.pretrain_critic(progress=False, log_every=3,
+                            on_metrics=stop_critic_at and _stop_at(stop_critic_at))
+    return {**{f'actor.{n}': t.clone() for n, t in learner.nets.actor.state_dict().items()},
+            **{f'critic.{n}': t.clone() for n, t in learner.nets.critic.state_dict().items()}}
+
+
+@pytest.mark.parametrize('kind', ['hetstat', 'flow_matching'])
+@pytest.mark.parametrize('stopped_in, stop, done', [('bc', {'stop_bc_at': 5}, 6),
+                                                    ('critic_pretrain', {'stop_critic_at': 3}, 4)])
+def test_a_phase_stopped_at_a_log_resumes_from_a_checkpoint_to_the_uninterrupted_weights(
+        tmp_path, kind, stopped_in, stop, done):
+    # flow_matching: its BC loss draws noise from torch's global generator, which the phase's
+    # checkpoint carries too.
+    expected = _pretrain(_learner_of_kind(kind))
+    first = _learner_of_kind(kind)
+    with pytest.raises(_StopAt):
+        _pretrain(first, **stop)
+    assert (first.phase.name, first.phase.done) == (stopped_in, done)
+    save_checkpoint(tmp_path / 'ckpt.pt', first.state_dict())
+    resumed = _learner_of_kind(kind)
+    resumed.load_state_dict(load_checkpoint(tmp_path / 'ckpt.pt'))
+    assert (resumed.phase.name, resumed.phase.done) == (stopped_in, done)
+    weights = _pretrain(resumed)
+    assert resumed.phase is None
+    assert (resumed.counters['bc_steps'], resumed.counters['critic_pretrain_steps']) == (20, 10)
+    assert weights.keys() == expected.keys()
+    assert all(torch.equal(weights[name], value) for name, value in expected.items())
+
+
+def test_a_phase_in_progress_refuses_another():
+    learner = _learner_of_kind('hetstat')
+    with pytest.raises(_StopAt):
+        learner.pretrain_policy(progress=False, on_metrics=_stop_at(5), log_every=5)
+    learner.start_finetuning()
+    with pytest.raises(RuntimeError, match='bc is in progress'):
+        learner.pretrain_critic(progress=False)
 
 
 def test_reference_is_frozen_and_reward_model_refined():

@@ -83,6 +83,13 @@ def pretrain_rows(run_dir):
         return [(row['phase'], row['step']) for row in csv.DictReader(handle)]
 
 
+def _without_wall_times(run_dir):
+    metrics = json.loads((run_dir / 'metrics.json').read_text())
+    for row in metrics['evaluations']:
+        del row['wall_s']
+    return metrics
+
+
 def test_a_stop_in_critic_pretraining_keeps_bc_and_the_rerun_ends_as_if_never_stopped(
         tmp_path, monkeypatch, capsys):
     config = _config(tmp_path)  # BC 30 steps, critic pretraining 10, both logged at 0 and end
@@ -90,36 +97,45 @@ def test_a_stop_in_critic_pretraining_keeps_bc_and_the_rerun_ends_as_if_never_st
     assert loop.main(['--config', config, '--run-dir', str(never_stopped)] + TINY) == 0
     run_dir = tmp_path / 'run'
     args = ['--config', config, '--run-dir', str(run_dir)] + TINY
-    signal_in_call(monkeypatch, updates, 'critic_pretrain_step', 3)  # seen at the step-9 log
+    signal_in_call(monkeypatch, updates, 'critic_pretrain_step', 1)  # seen at the step-0 log
     capsys.readouterr()
     assert loop.main(args) == 143
     err = capsys.readouterr().err
-    assert 'stopped by SIGTERM in critic pretraining' in err and 'restarts' in err
-    assert pretrain_rows(run_dir) == [('bc', '0'), ('bc', '29'), ('critic_pretrain', '0'),
-                                      ('critic_pretrain', '9')]
+    assert 'stopped by SIGTERM in critic pretraining at step 1 of 10' in err
+    assert 'continues critic pretraining' in err
+    assert pretrain_rows(run_dir) == [('bc', '0'), ('bc', '29'), ('critic_pretrain', '0')]
     monkeypatch.undo()
     train_bc, calls = bc.train_bc, []
     monkeypatch.setattr(bc, 'train_bc', lambda *a, **k: calls.append(1) or train_bc(*a, **k))
     assert loop.main(args) == 0
-    assert 'at critic pretraining (BC kept)' in capsys.readouterr().out
+    assert 'at critic pretraining step 1 of 10 (BC kept)' in capsys.readouterr().out
     assert calls == []  # BC was not trained again
-    assert pretrain_rows(run_dir) == pretrain_rows(never_stopped)  # the stopped phase's dropped
-    resumed, reference = (json.loads((d / 'metrics.json').read_text())
-                          for d in (run_dir, never_stopped))
+    assert pretrain_rows(run_dir) == pretrain_rows(never_stopped)
+    resumed, reference = _without_wall_times(run_dir), _without_wall_times(never_stopped)
     assert resumed['bc'] == reference['bc']
-    for row in resumed['evaluations'] + reference['evaluations']:
-        del row['wall_s']
-    assert resumed['evaluations'] == reference['evaluations']
+    assert resumed['evaluations'] == reference['evaluations']  # the same critic, step for step
     assert resumed['resumed_at_steps'] == []  # a resume before collection changes nothing
 
 
-def test_a_stop_in_bc_says_nothing_was_kept(tmp_path, monkeypatch, capsys):
+def test_a_stop_in_bc_keeps_its_steps_and_the_rerun_ends_as_if_never_stopped(
+        tmp_path, monkeypatch, capsys):
+    config = _config(tmp_path)
+    never_stopped = tmp_path / 'never_stopped'
+    assert loop.main(['--config', config, '--run-dir', str(never_stopped)] + TINY) == 0
     run_dir = tmp_path / 'run'
-    signal_in_call(monkeypatch, bc, 'train_bc', 1)  # seen at BC's first log, step 0
-    assert loop.main(['--config', _config(tmp_path), '--run-dir', str(run_dir)] + TINY) == 143
-    assert 'stopped by SIGTERM in BC, the first phase: nothing to keep' in (
-        capsys.readouterr().err)
-    assert not (run_dir / 'checkpoint.pt').exists()
+    args = ['--config', config, '--run-dir', str(run_dir)] + TINY
+    signal_in_call(monkeypatch, bc, 'train_bc', 1)  # seen at BC's first log, after step 0
+    capsys.readouterr()
+    assert loop.main(args) == 143
+    assert 'stopped by SIGTERM in BC at step 1 of 30' in capsys.readouterr().err
+    assert pretrain_rows(run_dir) == [('bc', '0')]
+    monkeypatch.undo()
+    assert loop.main(args) == 0
+    assert 'at BC step 1 of 30' in capsys.readouterr().out
+    assert pretrain_rows(run_dir) == pretrain_rows(never_stopped)
+    resumed, reference = _without_wall_times(run_dir), _without_wall_times(never_stopped)
+    assert resumed['bc'] == reference['bc']  # BC's weights are the uninterrupted ones
+    assert resumed['evaluations'] == reference['evaluations']
 
 
 def test_expert_training_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):

@@ -18,6 +18,7 @@ from csil_ros.core.chunks import chunk_discount, step_action_dim
 from csil_ros.core.config import LearnerConfig, MAX_REWARD, method_uses_coherent_reward
 from csil_ros.core.critics import Critic
 from csil_ros.core.data import DemonstrationSet
+from csil_ros.core.phases import PhaseInProgress
 from csil_ros.core.policies import build_policy
 from csil_ros.core.replay import DemonstrationReplay, OnlineReplay
 from csil_ros.core.runtime import adam, resolve_device, set_torch_threads, variance_dtype
@@ -104,6 +105,8 @@ class Learner:
         self.online_replay = OnlineReplay(obs_dim, action_dim, config.replay.online_capacity,
                                           self.device)
         self.counters = {'bc_steps': 0, 'critic_pretrain_steps': 0, 'updates': 0}
+        # The pretraining phase that has started and not finished (resumed by a checkpoint).
+        self.phase = None
 
     @staticmethod
     def _frozen_copy(module: torch.nn.Module) -> torch.nn.Module:
@@ -132,11 +135,30 @@ class Learner:
     def pretrain_policy(self, steps: int = None, progress: bool = True, on_metrics=None,
                         log_every: int = 500) -> dict:
         """Phase 1: faithful BC of the actor on the demonstrations."""
-        steps = self.config.bc.steps if steps is None else steps
+        phase = self._start_phase('bc', self.config.bc.steps if steps is None else steps)
         metrics = bc.train_bc(self.nets.actor, self.demo_replay, self.config.bc,
-                              self.index_generator, steps, progress, on_metrics, log_every)
-        self.counters['bc_steps'] += steps
+                              self.index_generator, phase, progress, on_metrics, log_every)
+        self._finish_phase(phase)
         return metrics
+
+    def _phase_optimizer(self, name: str) -> torch.optim.Optimizer:
+        if name == 'bc':
+            return adam(self.nets.actor.parameters(), self.config.bc.learning_rate)
+        return adam(self.nets.critic.parameters(), self.config.critic_pretrain.learning_rate)
+
+    def _start_phase(self, name: str, steps: int) -> PhaseInProgress:
+        """Return the phase restored from a checkpoint, or start it with a fresh optimiser."""
+        if self.phase is None:
+            self.phase = PhaseInProgress(name, steps, self._phase_optimizer(name))
+        elif (self.phase.name, self.phase.steps) != (name, steps):
+            raise RuntimeError(f'{self.phase.name} is in progress ({self.phase.done} of '
+                               f'{self.phase.steps} steps), not {name} with {steps} steps')
+        self.phase.restore_torch_rng()
+        return self.phase
+
+    def _finish_phase(self, phase: PhaseInProgress) -> None:
+        self.counters[f'{phase.name}_steps'] += phase.steps
+        self.phase = None
 
     def load_policy(self, data: bytes) -> None:
         """Use a pretrained policy (serialised bytes) as the actor instead of Phase 1."""
@@ -158,21 +180,21 @@ class Learner:
         if self.nets.reference is None:
             raise RuntimeError('call start_finetuning() before pretrain_critic()')
         cfg = self.config.critic_pretrain
-        steps = cfg.steps if steps is None else steps
-        optimizer = adam(self.nets.critic.parameters(), cfg.learning_rate)
+        phase = self._start_phase('critic_pretrain', cfg.steps if steps is None else steps)
         last = {}
-        bar = tqdm(range(steps), desc='critic pretraining', disable=not progress, unit='step',
-                   mininterval=1.0)
+        bar = tqdm(range(phase.done, phase.steps), desc='critic pretraining', unit='step',
+                   disable=not progress, mininterval=1.0, initial=phase.done, total=phase.steps)
         for step in bar:
             batch = self.demo_replay.sample(cfg.batch_size, self.index_generator)
-            metrics = updates.critic_pretrain_step(self.nets, optimizer, batch, self.settings,
-                                                   self.generator)
-            if step % log_every == 0 or step == steps - 1:
+            metrics = updates.critic_pretrain_step(self.nets, phase.optimizer, batch,
+                                                   self.settings, self.generator)
+            phase.done = step + 1
+            if step % log_every == 0 or step == phase.steps - 1:
                 last = metrics_to_floats(metrics)
                 bar.set_postfix(bellman=f'{last["sq_bellman_error"]:.4f}')
                 if on_metrics is not None:
                     on_metrics(step, last)
-        self.counters['critic_pretrain_steps'] += steps
+        self._finish_phase(phase)
         return last
 
     def ready_to_update(self) -> bool:
@@ -230,6 +252,8 @@ class Learner:
                  'index_generator': self.index_generator.get_state()}
         if self.nets.log_temperature is not None:
             state['log_temperature'] = self.nets.log_temperature.detach().clone()
+        if self.phase is not None:
+            state['phase'] = self.phase.state_dict()
         if include_replay:
             state['online_replay'] = self.online_replay.state_dict()
         return state
@@ -250,5 +274,9 @@ class Learner:
         self.counters = dict(state['counters'])
         self.generator.set_state(state['generator'])
         self.index_generator.set_state(state['index_generator'])
+        self.phase = None  # a checkpoint from between phases, or from before phases were kept
+        if 'phase' in state:
+            self.phase = PhaseInProgress.from_state_dict(
+                state['phase'], self._phase_optimizer(state['phase']['name']))
         if 'online_replay' in state:
             self.online_replay.load_state_dict(state['online_replay'])

@@ -18,17 +18,15 @@ class RunStopped(Exception):
     """A run stopped on request, what it finished checkpointed; the same command resumes it."""
 
     def __init__(self, signum: int, env_steps: int, budget: int, checkpoint_dir,
-                 phase: str = ''):
+                 phase: str = '', phase_done: int = 0, phase_steps: int = 0):
         name = signal.Signals(signum).name
         if not phase:
             text = (f'stopped by {name} at step {env_steps} of {budget}; checkpoint written to '
                     f'{checkpoint_dir}: the same command resumes from here')
-        elif phase == 'BC':
-            text = (f'stopped by {name} in BC, the first phase: nothing to keep, the same '
-                    'command starts over')
         else:
-            text = (f'stopped by {name} in {phase}; the phases before it are checkpointed in '
-                    f'{checkpoint_dir}: the same command restarts {phase}')
+            text = (f'stopped by {name} in {phase} at step {phase_done} of {phase_steps}; '
+                    f'checkpoint written to {checkpoint_dir}: the same command continues '
+                    f'{phase} from there')
         super().__init__(text)
         self.signum = signum
 

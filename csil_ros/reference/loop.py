@@ -145,13 +145,14 @@ class ReferenceRun:
         """
         Phase 1 (or a given policy), BC evaluation, then Phase 2 for coherent methods.
 
-        Each finished phase is checkpointed: a SIGINT/SIGTERM (seen when the phase logs, every
-        500 steps) or a crash in critic pretraining keeps BC, and the rerun starts Phase 2.
+        Each finished phase is checkpointed, and so is a phase stopped by SIGINT/SIGTERM (seen
+        when the phase logs, every 500 steps): the rerun continues it from that step with its
+        optimiser, ending as if never stopped. A crash in critic pretraining keeps BC and the
+        rerun starts Phase 2 again.
         """
         if self.next_phase == 'online':
             return
-        log = results.PretrainLog(self.run_dir / 'pretrain.csv',
-                                  keep_phases=('bc',) if self.next_phase != 'bc' else ())
+        log = results.PretrainLog(self.run_dir / 'pretrain.csv', self._kept_pretrain_rows())
         with StopRequest() as stop:
             try:
                 if self.next_phase == 'bc':
@@ -162,8 +163,28 @@ class ReferenceRun:
                         on_metrics=self._stoppable(log.writer('critic_pretrain'), stop))
                     self.next_phase = 'online'
                     self.save_checkpoint()
+            except RunStopped:
+                self.save_checkpoint()  # the phase in progress, resumable at its last log
+                raise
             finally:
                 log.close()
+
+    def _kept_pretrain_rows(self) -> dict:
+        """Return {phase: rows below this step, None for all} that a resume keeps."""
+        phase = self.learner.phase
+        done = phase.done if phase is not None else 0
+        if self.next_phase == 'bc':
+            return {'bc': done}
+        return {'bc': None, 'critic_pretrain': done}
+
+    def resume_point(self) -> str:
+        """Say where a restored run goes on: a pretraining phase's step or the online step."""
+        if self.next_phase == 'online':
+            return f'step {self.env_steps}'
+        name = 'BC' if self.next_phase == 'bc' else 'critic pretraining'
+        phase = self.learner.phase
+        done = f' step {phase.done} of {phase.steps}' if phase is not None else ' its start'
+        return name + done + (' (BC kept)' if self.next_phase == 'critic_pretrain' else '')
 
     def _pretrain_policy(self, on_metrics, stop):
         if self.config.policy:
@@ -184,7 +205,8 @@ class ReferenceRun:
             on_metrics(step, metrics)
             if stop:
                 raise RunStopped(stop.signum, self.env_steps, self.config.env_steps,
-                                 self.run_dir, phase=phase)
+                                 self.run_dir, phase, self.learner.phase.done,
+                                 self.learner.phase.steps)
         return write
 
     def _score(self, evaluation):
@@ -328,9 +350,7 @@ def run(config: ReferenceConfig, run_dir: Path, resume: bool = True,
     checkpoint = run_dir / 'checkpoint.pt'
     if resume and checkpoint.exists():
         experiment.restore(load_checkpoint(checkpoint))
-        where = (f'step {experiment.env_steps}' if experiment.next_phase == 'online' else
-                 'critic pretraining (BC kept)')
-        experiment._log(f'resumed {run_dir} at {where}')
+        experiment._log(f'resumed {run_dir} at {experiment.resume_point()}')
     experiment.pretrain()
     if config.method != 'bc':
         experiment.train()

@@ -17,13 +17,14 @@ CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_return_mean', 'eval_return
 class PretrainLog:
     """pretrain.csv: phase, step and the loss metrics of Phases 1 and 2 as they are logged."""
 
-    def __init__(self, path: Path, keep_phases=()):
-        # A run resumed after a checkpointed phase keeps that phase's rows and drops those of
-        # the phase it was stopped in, which starts over.
+    def __init__(self, path: Path, keep: dict = None):
+        # A resumed run keeps the rows of what its checkpoint holds, {phase: first step not
+        # kept, None for all of it}, and drops the rest: the steps it does again.
         kept = []
-        if keep_phases and path.is_file():
+        if keep and path.is_file():
             with open(path, newline='') as handle:
-                kept = [row for row in csv.DictReader(handle) if row['phase'] in keep_phases]
+                kept = [row for row in csv.DictReader(handle) if row['phase'] in keep and
+                        (keep[row['phase']] is None or int(row['step']) < keep[row['phase']])]
         self._handle = open(path, 'w', newline='')
         self._writer = None
         for row in kept:
