@@ -138,7 +138,7 @@ def test_a_phase_in_progress_refuses_another():
     with pytest.raises(_StopAt):
         learner.pretrain_policy(progress=False, on_metrics=_stop_at(5), log_every=5)
     learner.start_finetuning()
-    with pytest.raises(RuntimeError, match='bc is in progress'):
+    with pytest.raises(RuntimeError, match='bc is in progress .6 of 20 steps.: finish it'):
         learner.pretrain_critic(progress=False)
 
 

@@ -351,20 +351,8 @@ def _sigint_in_phase(stand_in, run_dir, phase):
         learner.stop()
 
 
-def test_sigint_during_bc_exits_at_once_without_a_checkpoint(stand_in, tmp_path):
-    _sigint_in_phase(stand_in, tmp_path / 'run', 'bc')
-    assert not (tmp_path / 'run' / 'checkpoint.pt').exists()
-    assert not stand_in.weights
-
-
-def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_skips_it(stand_in, tmp_path):
-    run_dir = tmp_path / 'run'
-    _sigint_in_phase(stand_in, run_dir, 'critic_pretrain')
-    state = load_checkpoint(run_dir / 'checkpoint.pt')
-    assert state['node']['next_phase'] == 'critic_pretrain'
-    assert state['learner']['counters']['bc_steps'] == 50
-    assert state['learner']['counters']['critic_pretrain_steps'] == 0
-    rows = MIN_ONLINE + 30
+def _restart_until_updates(stand_in, run_dir, rows):
+    """Restart the learner on run_dir with the default phases, feed rows, stop after them."""
     allowed = RateLimiter(1.0, MIN_ONLINE).allowed_updates(rows)
     stand_in.add(stream_rows(1, rows))
     stand_in.status.clear()
@@ -372,15 +360,47 @@ def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_skips_it(stan
     try:
         assert stand_in.spin_until(lambda: stand_in.latest('updates') == allowed, 60.0), \
             learner.output()
-        assert 'bc' not in {s['phase'] for s in stand_in.status}
+        phases = {s['phase'] for s in stand_in.status}
         _stopped_cleanly(learner)
     finally:
         learner.stop()
-    assert 'BC kept, critic pretraining restarts' in learner.output()
+    return learner.output(), phases, allowed
+
+
+def test_sigint_during_bc_keeps_its_steps_and_the_restart_continues_bc(stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    _sigint_in_phase(stand_in, run_dir, 'bc')
+    assert not stand_in.weights  # nothing published from an unfinished BC
     state = load_checkpoint(run_dir / 'checkpoint.pt')
-    assert state['node']['next_phase'] == 'online'
+    assert state['node']['next_phase'] == 'bc' and state['node']['weights_version'] == 0
+    done = state['learner']['phase']['done']
+    assert state['learner']['phase']['name'] == 'bc' and done > 0
+    assert state['learner']['counters']['bc_steps'] == 0  # counted when the phase ends
+    # The restart asks for 50 BC steps: a phase that has taken more ends at once with them.
+    output, phases, allowed = _restart_until_updates(stand_in, run_dir, MIN_ONLINE + 30)
+    assert f'resumed in BC at step {done} of 10000000' in output and 'BC continues' in output
+    assert min(stand_in.weights) == 1  # BC's policy is still version 1
+    counters = load_checkpoint(run_dir / 'checkpoint.pt')['learner']['counters']
+    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (max(50, done), 50)
+    assert counters['updates'] == allowed
+
+
+def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_continues_it(
+        stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    _sigint_in_phase(stand_in, run_dir, 'critic_pretrain')
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    assert state['node']['next_phase'] == 'critic_pretrain'
+    assert state['learner']['counters']['bc_steps'] == 50
+    done = state['learner']['phase']['done']
+    assert state['learner']['phase']['name'] == 'critic_pretrain' and done > 0
+    output, phases, allowed = _restart_until_updates(stand_in, run_dir, MIN_ONLINE + 30)
+    assert 'bc' not in phases
+    assert f'BC kept, critic pretraining continues at step {done} of 10000000' in output
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    assert state['node']['next_phase'] == 'online' and 'phase' not in state['learner']
     counters = state['learner']['counters']
-    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (50, 50)
+    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (50, max(50, done))
     assert counters['updates'] == allowed
 
 

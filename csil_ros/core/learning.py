@@ -147,17 +147,23 @@ class Learner:
         return adam(self.nets.critic.parameters(), self.config.critic_pretrain.learning_rate)
 
     def _start_phase(self, name: str, steps: int) -> PhaseInProgress:
-        """Return the phase restored from a checkpoint, or start it with a fresh optimiser."""
+        """
+        Return the phase restored from a checkpoint, or start it with a fresh optimiser.
+
+        A restored phase runs to the budget asked now (a restart may change it); one that has
+        already taken more steps ends at once with them.
+        """
         if self.phase is None:
             self.phase = PhaseInProgress(name, steps, self._phase_optimizer(name))
-        elif (self.phase.name, self.phase.steps) != (name, steps):
+        elif self.phase.name != name:
             raise RuntimeError(f'{self.phase.name} is in progress ({self.phase.done} of '
-                               f'{self.phase.steps} steps), not {name} with {steps} steps')
+                               f'{self.phase.steps} steps): finish it before {name}')
+        self.phase.steps = max(steps, self.phase.done)
         self.phase.restore_torch_rng()
         return self.phase
 
     def _finish_phase(self, phase: PhaseInProgress) -> None:
-        self.counters[f'{phase.name}_steps'] += phase.steps
+        self.counters[f'{phase.name}_steps'] += phase.done
         self.phase = None
 
     def load_policy(self, data: bytes) -> None:

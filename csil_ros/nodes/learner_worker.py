@@ -9,12 +9,13 @@ runs the phases of csil_ros.core.learning.Learner:
     -> updates paced by the rate limiter, weights every N updates or S seconds, checkpoints
 
 Version 1 goes out before critic pretraining so that the robots collect the warm-up with the
-BC policy meanwhile. A run stopped or killed in critic pretraining keeps BC and restarts only
-that phase. A resumed run skips the finished phases, loads the checkpoint, and publishes a
-version above any it published before (the checkpoint's and policy.safetensors', which is
-rewritten at every publication). It waits with its updates until the replay stream
-has refilled the online replay up to the checkpoint's replay_seq: the online replay is not in
-the checkpoint, the replay node holds it durably.
+BC policy meanwhile. A run stopped inside BC or critic pretraining checkpoints the phase's
+steps (core/phases.py) and the restart continues it; one killed in critic pretraining keeps BC
+and restarts only that phase. A resumed run skips the finished phases, loads the checkpoint,
+and publishes a version above any it published before (the checkpoint's and
+policy.safetensors', which is rewritten at every publication). It waits with its updates until
+the replay stream has refilled the online replay up to the checkpoint's replay_seq: the online
+replay is not in the checkpoint, the replay node holds it durably.
 
 With action chunks (learner.policy.chunk H) the learner's policy emits H * d values; the
 demonstrations and the streamed rows reach it as chunk transitions (csil_ros/core/chunks.py),
@@ -124,7 +125,7 @@ class LearnerWorker(threading.Thread):
                 self._pretrain()
             self._train()
         except Stopped:
-            pass
+            self._checkpoint_phase()
         except Exception as failure:  # the node reports it, exits 1, checkpoints nothing of it
             self.error = traceback.format_exc()
             self.logger.error(f'learner worker failed:\n{self.error}')
@@ -133,6 +134,14 @@ class LearnerWorker(threading.Thread):
                 self.settings.paths['diverged'].write_text(json.dumps({'error': str(failure)}))
         finally:
             self._finish()
+
+    def _checkpoint_phase(self):
+        """Checkpoint the pretraining phase a stop came in, so that the restart continues it."""
+        phase = self.learner.phase if self.learner is not None else None
+        if phase is not None and not self._pretrained:
+            self._checkpoint(next_phase=phase.name)
+            self.logger.info(f'stopped in {phase.name} at step {phase.done} of {phase.steps}: '
+                             f'checkpointed, a restart continues it')
 
     def _finish(self):
         try:
@@ -193,11 +202,19 @@ class LearnerWorker(threading.Thread):
                              f'the config has policy.chunk {self.chunk}')
         self.learner.load_state_dict(self.resume['learner'])
         # Checkpoints from before phase checkpoints were written only after pretraining.
-        next_phase = node.get('next_phase', 'online')
+        next_phase, phase = node.get('next_phase', 'online'), self.learner.phase
+        where = f' at step {phase.done} of {phase.steps}' if phase is not None else ''
+        if next_phase == 'bc':  # stopped in BC: nothing was published yet
+            self.logger.info(f'resumed in BC{where}, replay_seq {node["replay_seq"]}: BC '
+                             f'continues')
+            self.phase = 'bc'
+            self._pretrain()
+            return
         self.logger.info(f'resumed at update {self.learner.counters["updates"]}, '
                          f'replay_seq {node["replay_seq"]}, weights version '
                          f'{self.weights_version}'
-                         + (', BC kept, critic pretraining restarts'
+                         + ((', BC kept, critic pretraining ' +
+                             (f'continues{where}' if phase is not None else 'restarts'))
                             if next_phase == 'critic_pretrain' else ''))
         self._publish_weights()
         if next_phase == 'critic_pretrain':
