@@ -404,6 +404,27 @@ def test_sigint_during_critic_pretraining_keeps_bc_and_the_restart_continues_it(
     assert counters['updates'] == allowed
 
 
+def test_kill_9_during_critic_pretraining_keeps_bc_and_the_restart_redoes_that_phase(
+        stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    learner = LearnerProcess(run_dir, critic_pretrain={'steps': 10**7, 'batch_size': 32})
+    try:
+        assert stand_in.spin_until(lambda: stand_in.latest('phase') == 'critic_pretrain',
+                                   60.0), learner.output()
+        learner.process.kill()  # SIGKILL: only the checkpoint written before the phase
+        assert learner.process.wait(timeout=10.0) == -signal.SIGKILL
+    finally:
+        learner.stop()
+    state = load_checkpoint(run_dir / 'checkpoint.pt')
+    assert state['node']['next_phase'] == 'critic_pretrain' and 'phase' not in state['learner']
+    assert state['learner']['counters']['bc_steps'] == 50
+    output, phases, allowed = _restart_until_updates(stand_in, run_dir, MIN_ONLINE + 30)
+    assert 'bc' not in phases and 'BC kept, critic pretraining restarts' in output
+    counters = load_checkpoint(run_dir / 'checkpoint.pt')['learner']['counters']
+    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (50, 50)
+    assert counters['updates'] == allowed
+
+
 def test_pretrained_policy_is_version_1_and_a_wrong_one_exits_1(stand_in, tmp_path):
     values = {name: entry[0] for name, entry in PARAMETERS.items()}
     values.update({'policy.hidden_sizes': [32, 32], 'policy.num_features': 32, 'method': 'bc'})
