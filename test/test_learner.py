@@ -142,6 +142,27 @@ def test_a_phase_in_progress_refuses_another():
         learner.pretrain_critic(progress=False)
 
 
+def test_a_pretrained_policy_replaces_a_bc_phase_restored_in_progress(tmp_path):
+    # A run stopped in BC and restarted with a pretrained policy: the policy replaces BC and
+    # critic pretraining runs after it (it used to refuse: "bc is in progress").
+    stopped = _learner_of_kind('hetstat')
+    with pytest.raises(_StopAt):
+        stopped.pretrain_policy(progress=False, on_metrics=_stop_at(5), log_every=5)
+    save_checkpoint(tmp_path / 'ckpt.pt', stopped.state_dict())
+    trained = _learner_of_kind('hetstat')
+    trained.pretrain_policy(progress=False)
+    restarted = _learner_of_kind('hetstat')
+    restarted.load_state_dict(load_checkpoint(tmp_path / 'ckpt.pt'))
+    assert restarted.phase.name == 'bc'
+    restarted.load_policy(trained.export_policy(version=1))
+    assert restarted.phase is None
+    given = trained.nets.actor.state_dict()
+    assert all(torch.equal(t, given[n]) for n, t in restarted.nets.actor.state_dict().items())
+    restarted.start_finetuning()
+    restarted.pretrain_critic(progress=False)
+    assert (restarted.counters['bc_steps'], restarted.counters['critic_pretrain_steps']) == (0, 10)
+
+
 def test_reference_is_frozen_and_reward_model_refined():
     learner = ready_learner('csil')
     ref = {k: v.clone() for k, v in learner.nets.reference.state_dict().items()}

@@ -351,12 +351,12 @@ def _sigint_in_phase(stand_in, run_dir, phase):
         learner.stop()
 
 
-def _restart_until_updates(stand_in, run_dir, rows):
+def _restart_until_updates(stand_in, run_dir, rows, **overrides):
     """Restart the learner on run_dir with the default phases, feed rows, stop after them."""
     allowed = RateLimiter(1.0, MIN_ONLINE).allowed_updates(rows)
     stand_in.add(stream_rows(1, rows))
     stand_in.status.clear()
-    learner = LearnerProcess(run_dir)
+    learner = LearnerProcess(run_dir, **overrides)
     try:
         assert stand_in.spin_until(lambda: stand_in.latest('updates') == allowed, 60.0), \
             learner.output()
@@ -422,6 +422,25 @@ def test_kill_9_during_critic_pretraining_keeps_bc_and_the_restart_redoes_that_p
     assert 'bc' not in phases and 'BC kept, critic pretraining restarts' in output
     counters = load_checkpoint(run_dir / 'checkpoint.pt')['learner']['counters']
     assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (50, 50)
+    assert counters['updates'] == allowed
+
+
+def test_a_restart_in_bc_with_a_pretrained_policy_uses_it_and_pretrains_the_critic(
+        stand_in, tmp_path):
+    run_dir = tmp_path / 'run'
+    _sigint_in_phase(stand_in, run_dir, 'bc')
+    done = load_checkpoint(run_dir / 'checkpoint.pt')['learner']['phase']['done']
+    values = {name: entry[0] for name, entry in PARAMETERS.items()}
+    values.update({'policy.hidden_sizes': [32, 32], 'policy.num_features': 32})
+    policy = tmp_path / 'pretrained.safetensors'
+    policy.write_bytes(Learner(OBS_DIM, ACTION_DIM, learner_config(values),
+                               demonstrations()).export_policy(7))
+    output, _, allowed = _restart_until_updates(stand_in, run_dir, MIN_ONLINE + 30,
+                                                pretrained_policy=str(policy))
+    assert f"instead of the checkpoint's BC ({done} of 10000000 steps, dropped)" in output
+    assert min(stand_in.weights) == 1  # the given policy, published once it replaced BC
+    counters = load_checkpoint(run_dir / 'checkpoint.pt')['learner']['counters']
+    assert (counters['bc_steps'], counters['critic_pretrain_steps']) == (0, 50)
     assert counters['updates'] == allowed
 
 

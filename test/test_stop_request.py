@@ -138,6 +138,23 @@ def test_a_stop_in_bc_keeps_its_steps_and_the_rerun_ends_as_if_never_stopped(
     assert resumed['evaluations'] == reference['evaluations']
 
 
+def test_a_rerun_with_a_policy_replaces_the_stopped_bc_and_its_rows(
+        tmp_path, monkeypatch, capsys):
+    config = _config(tmp_path)
+    bc_run = tmp_path / 'bc'
+    assert loop.main(['--config', config, '--run-dir', str(bc_run), '--method', 'bc'] + TINY) == 0
+    run_dir = tmp_path / 'run'
+    args = ['--config', config, '--run-dir', str(run_dir)] + TINY
+    signal_in_call(monkeypatch, bc, 'train_bc', 1)
+    assert loop.main(args) == 143
+    monkeypatch.undo()
+    assert loop.main(args + ['--policy', str(bc_run / 'policy.safetensors')]) == 0
+    assert {phase for phase, _ in pretrain_rows(run_dir)} == {'critic_pretrain'}
+    assert 'the given policy replaces BC, stopped at step 1 of 30' in capsys.readouterr().out
+    given, rerun = _without_wall_times(bc_run), _without_wall_times(run_dir)
+    assert rerun['bc'] == given['bc']  # evaluated the given policy, not the stopped BC
+
+
 def test_expert_training_stops_with_a_checkpoint_and_resumes(tmp_path, monkeypatch, capsys):
     warmup = expert_training.sac_config(0, 1).replay.min_online_transitions
     args = ['--task', 'hopper', '--env-steps', str(warmup + 40), '--eval-every', '100000',

@@ -167,11 +167,18 @@ class Learner:
         self.phase = None
 
     def load_policy(self, data: bytes) -> None:
-        """Use a pretrained policy (serialised bytes) as the actor instead of Phase 1."""
+        """
+        Use a pretrained policy (serialised bytes) as the actor instead of Phase 1.
+
+        A BC phase in progress (restored from a checkpoint of a run stopped in BC) is dropped:
+        the given policy replaces BC, so critic pretraining can start after it.
+        """
         expected = {'obs_dim': self.obs_dim, 'action_dim': self.action_dim,
                     'policy': self.config.policy.to_dict()}
         policy, _ = policy_from_bytes(data, expected_architecture=expected)
         self.nets.actor.load_state_dict(policy.state_dict())
+        if self.phase is not None and self.phase.name == 'bc':
+            self.phase = None
 
     def start_finetuning(self) -> None:
         """Copy the BC actor into the reward model and the frozen reference pi_BC."""

@@ -167,8 +167,11 @@ class LearnerWorker(threading.Thread):
     def _pretrain(self):
         learner, every = self.learner, self.settings.metrics_every
         if self.settings.pretrained_policy:
+            unfinished_bc = learner.phase
             learner.load_policy(Path(self.settings.pretrained_policy).read_bytes())
-            self.logger.info(f'loaded the pretrained policy {self.settings.pretrained_policy}')
+            self.logger.info(f'loaded the pretrained policy {self.settings.pretrained_policy}'
+                             + (f" instead of the checkpoint's BC ({unfinished_bc.done} of "
+                                f'{unfinished_bc.steps} steps, dropped)' if unfinished_bc else ''))
         else:
             learner.pretrain_policy(progress=False, on_metrics=self._phase_metrics('bc'),
                                     log_every=every)
@@ -205,9 +208,11 @@ class LearnerWorker(threading.Thread):
         next_phase, phase = node.get('next_phase', 'online'), self.learner.phase
         where = f' at step {phase.done} of {phase.steps}' if phase is not None else ''
         if next_phase == 'bc':  # stopped in BC: nothing was published yet
-            self.logger.info(f'resumed in BC{where}, replay_seq {node["replay_seq"]}: BC '
-                             f'continues')
-            self.phase = 'bc'
+            given = bool(self.settings.pretrained_policy)
+            self.logger.info(f'resumed in BC{where}, replay_seq {node["replay_seq"]}: '
+                             + ('the pretrained policy replaces it' if given else 'BC continues'))
+            if not given:
+                self.phase = 'bc'
             self._pretrain()
             return
         self.logger.info(f'resumed at update {self.learner.counters["updates"]}, '

@@ -173,8 +173,8 @@ class ReferenceRun:
         """Return {phase: rows below this step, None for all} that a resume keeps."""
         phase = self.learner.phase
         done = phase.done if phase is not None else 0
-        if self.next_phase == 'bc':
-            return {'bc': done}
+        if self.next_phase == 'bc':  # a given policy replaces the stopped BC and its rows
+            return {'bc': 0 if self.config.policy else done}
         return {'bc': None, 'critic_pretrain': done}
 
     def resume_point(self) -> str:
@@ -188,6 +188,10 @@ class ReferenceRun:
 
     def _pretrain_policy(self, on_metrics, stop):
         if self.config.policy:
+            if self.learner.phase is not None:
+                phase = self.learner.phase
+                self._log(f'the given policy replaces BC, stopped at step {phase.done} of '
+                          f'{phase.steps}')
             self.learner.load_policy(Path(self.config.policy).read_bytes())
         elif self.config.method != 'sac':
             self.learner.pretrain_policy(progress=self.progress,
