@@ -3,7 +3,7 @@
 
 A bag of the default task's topics is generated in a temporary folder: joint states at a high
 rate (500 Hz by default) plus 20 Hz commands, puck and goal poses and episode events, about
-105k messages. Timed on that same bag, in the same run, best of --repeats:
+108k messages. Timed on that same bag, in the same run, best of --repeats:
   - the importer: read, decode, vectorise through the push contract, split and align episodes,
     build and save the demonstration set;
   - rosbags' own loop: AnyReader.messages() with AnyReader.deserialize() on every message.
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='csil-ros bench import', description=__doc__.strip(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--seconds', type=float, default=200.0,
-                        help='recording length (5 s episodes); 200 s gives ~105k messages')
+                        help='recording length (5 s episodes); 200 s gives ~108k messages')
     parser.add_argument('--joint-hz', type=float, default=500.0, help='joint state rate')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     parser.add_argument('--repeats', type=int, default=3, help='timings per side (best kept)')
