@@ -154,8 +154,8 @@ def test_a_pretrained_policy_replaces_a_bc_phase_restored_in_progress(tmp_path):
     restarted = _learner_of_kind('hetstat')
     restarted.load_state_dict(load_checkpoint(tmp_path / 'ckpt.pt'))
     assert restarted.phase.name == 'bc'
-    restarted.load_policy(trained.export_policy(version=1))
-    assert restarted.phase is None
+    dropped = restarted.load_policy(trained.export_policy(version=1))
+    assert restarted.phase is None and (dropped.name, dropped.done) == ('bc', 6)
     given = trained.nets.actor.state_dict()
     assert all(torch.equal(t, given[n]) for n, t in restarted.nets.actor.state_dict().items())
     restarted.start_finetuning()

@@ -12,6 +12,7 @@ demonstrations and online transitions are chunk transitions (core/chunks.py).
 """
 
 import copy
+from typing import Optional
 
 from csil_ros.core import bc, updates
 from csil_ros.core.chunks import chunk_discount, step_action_dim
@@ -166,19 +167,22 @@ class Learner:
         self.counters[f'{phase.name}_steps'] += phase.done
         self.phase = None
 
-    def load_policy(self, data: bytes) -> None:
+    def load_policy(self, data: bytes) -> Optional[PhaseInProgress]:
         """
         Use a pretrained policy (serialised bytes) as the actor instead of Phase 1.
 
-        A BC phase in progress (restored from a checkpoint of a run stopped in BC) is dropped:
-        the given policy replaces BC, so critic pretraining can start after it.
+        A BC phase in progress (restored from a checkpoint of a run stopped in BC) is dropped
+        and returned, for the caller to report: the given policy replaces BC, so critic
+        pretraining can start after it. Returns None where there was none.
         """
         expected = {'obs_dim': self.obs_dim, 'action_dim': self.action_dim,
                     'policy': self.config.policy.to_dict()}
         policy, _ = policy_from_bytes(data, expected_architecture=expected)
         self.nets.actor.load_state_dict(policy.state_dict())
-        if self.phase is not None and self.phase.name == 'bc':
+        dropped = self.phase if self.phase is not None and self.phase.name == 'bc' else None
+        if dropped is not None:
             self.phase = None
+        return dropped
 
     def start_finetuning(self) -> None:
         """Copy the BC actor into the reward model and the frozen reference pi_BC."""

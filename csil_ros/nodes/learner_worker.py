@@ -167,11 +167,10 @@ class LearnerWorker(threading.Thread):
     def _pretrain(self):
         learner, every = self.learner, self.settings.metrics_every
         if self.settings.pretrained_policy:
-            unfinished_bc = learner.phase
-            learner.load_policy(Path(self.settings.pretrained_policy).read_bytes())
+            dropped = learner.load_policy(Path(self.settings.pretrained_policy).read_bytes())
             self.logger.info(f'loaded the pretrained policy {self.settings.pretrained_policy}'
-                             + (f" instead of the checkpoint's BC ({unfinished_bc.done} of "
-                                f'{unfinished_bc.steps} steps, dropped)' if unfinished_bc else ''))
+                             + (f" instead of the checkpoint's BC ({dropped.done} of "
+                                f'{dropped.steps} steps, dropped)' if dropped else ''))
         else:
             learner.pretrain_policy(progress=False, on_metrics=self._phase_metrics('bc'),
                                     log_every=every)

@@ -188,11 +188,10 @@ class ReferenceRun:
 
     def _pretrain_policy(self, on_metrics, stop):
         if self.config.policy:
-            if self.learner.phase is not None:
-                phase = self.learner.phase
-                self._log(f'the given policy replaces BC, stopped at step {phase.done} of '
-                          f'{phase.steps}')
-            self.learner.load_policy(Path(self.config.policy).read_bytes())
+            dropped = self.learner.load_policy(Path(self.config.policy).read_bytes())
+            if dropped is not None:
+                self._log(f'the given policy replaces BC, stopped at step {dropped.done} of '
+                          f'{dropped.steps}')
         elif self.config.method != 'sac':
             self.learner.pretrain_policy(progress=self.progress,
                                          on_metrics=self._stoppable(on_metrics, stop, 'BC'))
