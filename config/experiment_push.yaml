@@ -167,6 +167,10 @@ learner:
       # pre-tanh variance ceiling of the HetStat policy, pre-tanh action units squared. Range 1e-06
       # .. 100.0. Default: 0.75. Read-only.
       prior_variance: 0.75
+      # pre-tanh variance floor of the Gaussian policies (and so the sharpest coherent reward),
+      # pre-tanh action units squared; the reference 1e-5. Range 1e-08 .. 1.0. Default: 1.0e-05.
+      # Read-only.
+      variance_floor: 1.0e-05
       # lowest log-std of the MLP policy, log pre-tanh action units. Range -20.0 .. 5.0. Default:
       # -5.0. Read-only.
       mlp_log_std_min: -5.0

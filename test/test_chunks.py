@@ -6,13 +6,13 @@ from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, small_config
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.chunks import (ActionQueue, chunk_action_dim, chunk_demonstrations,
                                   chunk_discount, ChunkAssembler, step_action_dim)
-from csil_ros.core.config import MAX_REWARD, PolicyConfig
+from csil_ros.core.config import MIN_VAR, PolicyConfig
 from csil_ros.core.data import transitions_from_episodes
 from csil_ros.core.learning import Learner
 from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import (policy_from_bytes, policy_info, policy_to_bytes,
                                          PolicyFormatError)
-from csil_ros.core.spaces import coherent_alpha, uniform_prior_log_prob
+from csil_ros.core.spaces import coherent_alpha, max_coherent_reward, uniform_prior_log_prob
 from csil_ros.reference.loop import load_config, main
 from csil_ros.reference.rollouts import run_episode
 import numpy as np
@@ -176,7 +176,7 @@ def test_a_learner_with_chunks_of_four_pretrains_and_updates_on_the_extended_act
     assert s.alpha == coherent_alpha(4 * ACTION_DIM) == 1 / 8
     assert s.prior_log_prob == uniform_prior_log_prob(8)
     assert s.gamma == pytest.approx(0.99 ** 4)
-    assert s.max_value == pytest.approx(MAX_REWARD / (1 - 0.99 ** 4))
+    assert s.max_value == pytest.approx(max_coherent_reward(MIN_VAR) / (1 - 0.99 ** 4))
     learner.pretrain_policy(progress=False)
     learner.start_finetuning()
     learner.pretrain_critic(progress=False)

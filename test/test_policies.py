@@ -1,14 +1,16 @@
-"""Policy numerics: HetStat at initialisation, its fused variance, bf16 precision, activations."""
+"""Policy numerics: HetStat at initialisation, its fused variance, bf16, the floor, activations."""
 
 import dataclasses
 import math
 
 from core_fixtures import ACTION_DIM, OBS_DIM, random_demos, small_config
-from csil_ros.core.config import PolicyConfig
+from csil_ros.core.config import MIN_VAR, PolicyConfig
 from csil_ros.core.learning import Learner
 from csil_ros.core.policies import (build_policy, periodic_relu_activation, sin_cos_activation,
                                     triangle_activation)
 from csil_ros.core.runtime import native_bf16_matmul
+from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes
+from csil_ros.core.spaces import max_coherent_reward
 import pytest
 import torch
 
@@ -61,6 +63,41 @@ def test_the_learner_computes_the_variance_in_float32_unless_asked():
         config = dataclasses.replace(small_config(), variance_precision=setting)
         learner = Learner(OBS_DIM, ACTION_DIM, config, random_demos())
         assert learner.policy.variance_dtype == dtype
+
+
+@pytest.mark.parametrize('kind', ['hetstat', 'mlp'])
+def test_the_variance_floor_bounds_the_std_from_below_and_travels_with_the_weights(kind):
+    floor = 0.01
+    lowest = math.sqrt(0.75) * math.tanh(math.sqrt(floor)) if kind == 'hetstat' else 0.1
+    obs = torch.randn(512, 6)
+    scales = {}
+    for variance_floor in (MIN_VAR, floor):
+        torch.manual_seed(3)
+        policy = build_policy(6, 3, PolicyConfig(kind=kind, variance_floor=variance_floor))
+        with torch.no_grad():  # the std at its lowest: the variance term or log-std ~ 0
+            if kind == 'hetstat':
+                policy.scale_tril_raw.copy_(torch.diag_embed(torch.full((3, 256), -20.0)))
+            else:
+                policy.log_scale_layer.bias.fill_(-100.0)
+            scales[variance_floor] = policy(obs).scale
+    assert scales[MIN_VAR].min() < 0.5 * lowest, 'the reference floor lets the std go lower'
+    assert scales[floor].min() >= lowest - 1e-6
+    assert scales[floor].min() < 1.5 * lowest
+    restored, _ = policy_from_bytes(policy_to_bytes(policy, 1, 0))
+    assert restored.config.variance_floor == floor
+    assert torch.equal(restored(obs).scale, scales[floor])
+
+
+def test_the_value_bound_follows_the_variance_floor():
+    assert max_coherent_reward(MIN_VAR) == pytest.approx(6.45, abs=0.01)  # the reference's
+    assert max_coherent_reward(0.01) == pytest.approx(-0.5 * math.log(0.01) + math.log(2))
+    config = dataclasses.replace(small_config(), policy=PolicyConfig(
+        hidden_sizes=(32, 32), num_features=32, variance_floor=0.01))
+    learner = Learner(OBS_DIM, ACTION_DIM, config, random_demos())
+    assert learner.settings.max_value == pytest.approx(max_coherent_reward(0.01) / 0.01)
+    for bad in (0.0, -1e-3, 0.75, float('nan')):
+        with pytest.raises(ValueError, match='variance_floor'):
+            PolicyConfig(variance_floor=bad)
 
 
 @pytest.mark.parametrize('activation', [triangle_activation, sin_cos_activation,

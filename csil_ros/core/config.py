@@ -10,9 +10,8 @@ import math
 
 from csil_ros.core.chunks import check_chunk
 
-# Variance floor of the HetStat policy and the reward bound it implies (sil/config.py).
+# Variance floor of the HetStat policy (sil/config.py): PolicyConfig.variance_floor's default.
 MIN_VAR = 1e-5
-MAX_REWARD = -0.5 * math.log(MIN_VAR) + math.log(2.0)
 
 POLICY_KINDS = ('hetstat', 'mlp', 'flow', 'flow_mlp', 'flow_matching', 'flow_matching_mlp')
 GAUSSIAN_KINDS = ('hetstat', 'mlp')  # tanh-Gaussian policies: one loc and one std per action
@@ -34,6 +33,12 @@ class PolicyConfig:
     activation: str = 'triangle'  # periodic activation of the stationary features
     log_lengthscale_init: float = -5.0  # HetStat input scaling exp(-5), trainable
     prior_variance: float = 0.75  # pre-tanh variance ceiling, ~ uniform prior after tanh
+    # Pre-tanh variance under the square root of the HetStat std (the reference's MIN_VAR;
+    # the MLP kinds add its root to their std): the most precise the policy, and so the
+    # coherent reward, can be, and the bound V(s') is clipped at. A demonstrator
+    # whose actions scatter more than the policy's BC fit says between its episodes (a noisy
+    # teleoperator, few episodes) is better described by a floor near its noise variance.
+    variance_floor: float = MIN_VAR
     mlp_log_std_min: float = -5.0  # MLP policy log-std range (Acme's ClampedScaleNormalTanh)
     mlp_log_std_max: float = 0.0
     flow_layers: int = 5  # rational-quadratic spline layers on [-1, 1] after the tanh (seed B.1)
@@ -59,6 +64,9 @@ class PolicyConfig:
             raise ValueError('hidden_sizes and bottleneck must be positive')
         if self.prior_variance <= 0.0:
             raise ValueError(f'prior_variance must be > 0, got {self.prior_variance}')
+        if not 0.0 < self.variance_floor < self.prior_variance:
+            raise ValueError(f'variance_floor must be in (0, prior_variance = '
+                             f'{self.prior_variance}), got {self.variance_floor}')
         if self.mlp_log_std_min >= self.mlp_log_std_max:
             raise ValueError('mlp_log_std_min must be < mlp_log_std_max')
         if self.flow_matching_steps < 1:

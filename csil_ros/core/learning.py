@@ -16,7 +16,7 @@ from typing import Optional
 
 from csil_ros.core import bc, updates
 from csil_ros.core.chunks import chunk_discount, step_action_dim
-from csil_ros.core.config import LearnerConfig, MAX_REWARD, method_uses_coherent_reward
+from csil_ros.core.config import LearnerConfig, method_uses_coherent_reward
 from csil_ros.core.critics import Critic
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.phases import PhaseInProgress
@@ -25,7 +25,7 @@ from csil_ros.core.replay import DemonstrationReplay, OnlineReplay
 from csil_ros.core.runtime import adam, resolve_device, set_torch_threads, variance_dtype
 from csil_ros.core.serialization import policy_from_bytes, policy_to_bytes
 from csil_ros.core.spaces import (check_refinement_temperature, coherent_alpha,
-                                  uniform_prior_log_prob)
+                                  max_coherent_reward, uniform_prior_log_prob)
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -75,13 +75,14 @@ class Learner:
             check_refinement_temperature(ft.beta, alpha)
         warmup_learning_rate(ft.actor_learning_rate, 0, ft.actor_warmup_updates)
         # One transition is one chunk: the critic bootstraps H steps on. A chunk's coherent
-        # reward is bounded by MAX_REWARD as a step's is (alpha = 1 / (H d)).
+        # reward has a step's bound (alpha = 1 / (H d)).
         gamma = chunk_discount(ft.discount, self.chunk)
         self.settings = updates.UpdateSettings(
             method=config.method, alpha=alpha, prior_log_prob=uniform_prior_log_prob(action_dim),
             beta=ft.beta, gamma=gamma, tau=ft.tau, jacobian_penalty=ft.jacobian_penalty,
             refine_reward=ft.refine_reward, log_ratio_floor=ft.online_log_ratio_floor,
-            max_value=MAX_REWARD / (1.0 - gamma), target_entropy=-float(action_dim),
+            max_value=max_coherent_reward(config.policy.variance_floor) / (1.0 - gamma),
+            target_entropy=-float(action_dim),
             reward_in_q=ft.reward_in_q, reward_grad_clip=ft.reward_grad_clip,
             per_head_bellman=config.critic.per_head_bellman)
 

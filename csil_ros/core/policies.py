@@ -10,7 +10,7 @@ has bc_loss(obs, action, config) -> (loss, metrics) for Phase 1 (config: BCConfi
 import math
 
 from csil_ros.core import losses
-from csil_ros.core.config import BCConfig, MIN_VAR, PolicyConfig
+from csil_ros.core.config import BCConfig, PolicyConfig
 from csil_ros.core.distributions import TanhGaussian
 from csil_ros.core.flow_matching import flow_matching_loss, FlowMatchingDistribution
 from csil_ros.core.flows import likelihood_bc_loss, SplineFlow, SplineParameters
@@ -129,7 +129,8 @@ class HetStatPolicy(nn.Module):
 
     def _head(self, f_loc: torch.Tensor, f_var: torch.Tensor) -> TanhGaussian:
         loc = f_loc @ self.loc_weights
-        scale = self._prior_std * torch.tanh(torch.sqrt(MIN_VAR + self.variance(f_var)))
+        scale = self._prior_std * torch.tanh(
+            torch.sqrt(self.config.variance_floor + self.variance(f_var)))
         return TanhGaussian(loc, scale)
 
     def forward(self, obs: torch.Tensor) -> TanhGaussian:
@@ -147,7 +148,7 @@ class HetStatPolicy(nn.Module):
         f = self.features(obs)
         loc = f @ self.loc_weights
         cut_scale = self._prior_std * torch.tanh(
-            torch.sqrt(MIN_VAR + self.variance(f.detach())))
+            torch.sqrt(self.config.variance_floor + self.variance(f.detach())))
         return loc, TanhGaussian(loc.detach(), cut_scale)
 
     def bc_loss(self, obs: torch.Tensor, action: torch.Tensor, config: BCConfig = None):
@@ -173,7 +174,7 @@ class MLPPolicy(nn.Module):
     def _scale(self, h: torch.Tensor) -> torch.Tensor:
         lo, hi = self.config.mlp_log_std_min, self.config.mlp_log_std_max
         unit = 0.5 * (torch.tanh(self.log_scale_layer(h)) + 1.0)
-        return math.sqrt(MIN_VAR) + torch.exp(lo + (hi - lo) * unit)
+        return math.sqrt(self.config.variance_floor) + torch.exp(lo + (hi - lo) * unit)
 
     def forward(self, obs: torch.Tensor) -> TanhGaussian:
         """Return the action distribution q(a|s)."""

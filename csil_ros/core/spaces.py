@@ -72,6 +72,18 @@ def coherent_alpha(action_dim: int) -> float:
     return 1.0 / action_dim
 
 
+def max_coherent_reward(variance_floor: float) -> float:
+    """
+    Return CSIL's bound on a step's coherent reward, -log(variance_floor) / 2 + log 2.
+
+    The authors' MAX_REWARD (sil/config.py) for the HetStat variance floor; V(s') is clipped
+    at it over (1 - gamma).
+    """
+    if not variance_floor > 0.0:
+        raise ValueError(f'variance_floor must be > 0, got {variance_floor}')
+    return -0.5 * math.log(variance_floor) + math.log(2.0)
+
+
 def check_refinement_temperature(beta: float, alpha: float) -> float:
     """Validate the KL-to-BC weight beta of the finetuning phase: 0 <= beta < alpha."""
     if not (0.0 <= beta < alpha):

@@ -50,7 +50,7 @@ class UpdateSettings:
     jacobian_penalty: float
     refine_reward: bool
     log_ratio_floor: float
-    max_value: float  # CSIL bound on V(s'): MAX_REWARD / (1 - gamma)
+    max_value: float  # CSIL bound on V(s'): spaces.max_coherent_reward / (1 - gamma)
     target_entropy: float  # SAC / SQIL: -d
     # CSIL option: the critic learns only the continuation C(s, a) = gamma E[V(s')] and
     # Q = r(s, a) + C(s, a) adds the reward model's known reward (FinetuneConfig.reward_in_q).

@@ -39,6 +39,9 @@ FIELD_DOCS = {
                                     'of observation units (trainable)', (-20.0, 20.0)),
     'policy.prior_variance': ('pre-tanh variance ceiling of the HetStat policy, pre-tanh '
                               'action units squared', (1e-6, 100.0)),
+    'policy.variance_floor': ('pre-tanh variance floor of the Gaussian policies (and so the '
+                              'sharpest coherent reward), pre-tanh action units squared; the '
+                              'reference 1e-5', (1e-8, 1.0)),
     'policy.mlp_log_std_min': ('lowest log-std of the MLP policy, log pre-tanh action units',
                                (-20.0, 5.0)),
     'policy.mlp_log_std_max': ('highest log-std of the MLP policy, log pre-tanh action units',
