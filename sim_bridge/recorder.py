@@ -36,7 +36,7 @@ from rosbags.typesys import get_typestore, Stores
 from sim_bridge.messages import (COMMAND, command_message, EVENT, event_message, QOS,
                                  recorded_qos, StateMessages)
 from sim_bridge.runner import TaskRunner
-from sim_bridge.tasks import DEFAULT_TASK, make_expert, TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, EXPERT_STYLES, make_expert, TASK_NAMES
 from tqdm import tqdm
 
 LATENCY_NS = 1_000_000  # a command follows the observation it answers by 1 ms
@@ -65,13 +65,16 @@ def build_parser():
     parser.add_argument('--start-time', type=float, default=None, metavar='SECONDS',
                         help='stamp of the first message, seconds since the epoch '
                              '(default: now)')
+    parser.add_argument('--expert-style', choices=sorted(EXPERT_STYLES), default='teleoperator',
+                        help="push's demonstrator: 'teleoperator' (the bundled bags') or "
+                        "'markov' (acts on the observation alone; sim_bridge/tasks/README.md)")
     parser.add_argument('--force', action='store_true', help='replace an existing bag')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     return parser
 
 
 def record(path, task, episodes, seed, storage='mcap', compression='zstd', start_ns=None,
-           progress=True):
+           progress=True, expert_style='teleoperator'):
     """
     Write ``episodes`` expert episodes into a new bag folder ``path``.
 
@@ -79,7 +82,7 @@ def record(path, task, episodes, seed, storage='mcap', compression='zstd', start
     ValueError (no expert for the task) or rosbags' WriterError.
     """
     runner = TaskRunner(task, seed)
-    expert = make_expert(task, runner.env)
+    expert = make_expert(task, runner.env, expert_style)
     # An independent stream for the expert: default_rng(seed) would repeat the env's draws.
     expert_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
     bounds = runner.env.action_bounds
@@ -195,7 +198,8 @@ def main(argv=None):
         bag = scratch / target.name
         start_ns = None if args.start_time is None else round(args.start_time * 1e9)
         counts, ends = record(bag, args.task, args.episodes, args.seed, args.storage,
-                              args.compression, start_ns, progress=not args.quiet)
+                              args.compression, start_ns, progress=not args.quiet,
+                              expert_style=args.expert_style)
         name_like_ros2_bag_record(bag)
         verify(bag, counts)
         if os.path.lexists(target):

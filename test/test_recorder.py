@@ -213,3 +213,31 @@ def test_task_without_expert_fails_clearly(tmp_path, capsys, monkeypatch):
     assert recorder.main(['-o', str(tmp_path / 'bag'), '--task', 'hopper', '--quiet']) == 1
     assert 'no expert for task' in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_markov_style_records_its_own_demonstrator(tmp_path):
+    """--expert-style markov: the bag's commands are the memoryless demonstrator's actions."""
+    paths = {style: tmp_path / style for style in ('teleoperator', 'markov')}
+    for style, path in paths.items():
+        assert _record(path, '--episodes', '2', '--expert-style', style) == 0
+    commands = {style: np.array([r[3].data for r in _read(path)[0] if r[0] == '/command'])
+                for style, path in paths.items()}
+    assert commands['markov'].shape == commands['teleoperator'].shape == (200, 3)
+    assert not np.allclose(commands['markov'], commands['teleoperator'])
+    # The markov bag's first episode, replayed through a markov expert with the recorder's
+    # stream, gives its commands again (physical units: the command topic's).
+    env = make_task('push')
+    expert = tasks.make_expert('push', env, 'markov')
+    expert.reset(np.random.default_rng(np.random.SeedSequence(0).spawn(1)[0]))
+    observation, _ = env.reset(seed=0)
+    for command in commands['markov'][:100]:
+        action = expert.act(observation)
+        np.testing.assert_allclose(env.action_bounds.from_unit(action), command, atol=1e-6)
+        observation = env.step(action)[0]
+
+
+def test_an_expert_style_other_tasks_lack_fails_clearly(tmp_path, capsys):
+    assert recorder.main(['-o', str(tmp_path / 'bag'), '--task', 'hopper', '--expert-style',
+                          'markov', '--quiet']) == 1
+    assert "expert style 'markov' is push's" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_bridge.tasks import DEFAULT_TASK, episode_outcome, make_task, TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, episode_outcome, make_expert, make_task, TASK_NAMES
 from sim_bridge.tasks import push
-from sim_bridge.tasks.push_expert import PushExpert
+from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
 
 
 def _rollout(env, seed, actions):
@@ -121,9 +121,10 @@ def test_forward_kinematics_and_jacobian_match_mujoco():
     np.testing.assert_allclose(push.fingertip_jacobian(q), jacp[:2, :3], atol=1e-12)
 
 
-def test_scripted_expert_succeeds_at_least_95_percent():
+@pytest.mark.parametrize('style', sorted(EXPERT_STYLES))
+def test_scripted_expert_succeeds_at_least_95_percent(style):
     env = make_task('push')
-    expert = PushExpert(env)
+    expert = make_expert('push', env, style)
     successes, turns = [], set()
     for episode in range(100):
         obs, _ = env.reset(seed=episode)
@@ -137,6 +138,32 @@ def test_scripted_expert_succeeds_at_least_95_percent():
         successes.append(info['success'])
     assert np.mean(successes) >= 0.95
     assert turns == {1.0, -1.0}
+
+
+def _noiseless_actions(style, history_seed, observations):
+    """Actions of a noise- and pause-free expert on observations, after its own episode."""
+    env = make_task('push')
+    expert = PushExpert(env, rng=history_seed, noise_std=0.0, pause_prob=0.0,
+                        **{k: v for k, v in EXPERT_STYLES[style].items() if k == 'memory'})
+    obs, _ = env.reset(seed=history_seed)
+    for _ in range(60):  # a history of its own: phase and per-episode draws set
+        obs = env.step(expert.act(obs))[0]
+    return np.stack([expert.act(o) for o in observations])
+
+
+def test_markov_expert_acts_on_the_observation_alone():
+    env = make_task('push')
+    observations, obs = [], env.reset(seed=21)[0]
+    expert = make_expert('push', env, 'markov')
+    expert.reset(21)
+    for _ in range(100):
+        observations.append(obs)
+        obs = env.step(expert.act(obs))[0]
+    for style, same in (('markov', True), ('teleoperator', False)):
+        a, b = (_noiseless_actions(style, seed, observations) for seed in (1, 2))
+        assert np.allclose(a, b) == same, style
+    with pytest.raises(ValueError, match='known: teleoperator, markov'):
+        make_expert('push', env, 'jittery')
 
 
 def test_expert_is_reproducible_from_its_seed():

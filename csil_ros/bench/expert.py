@@ -22,15 +22,15 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
-from sim_bridge.tasks import DEFAULT_TASK, make_expert, make_task, TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, EXPERT_STYLES, make_expert, make_task, TASK_NAMES
 from std_msgs.msg import Float64MultiArray, String
 
 
-def evaluate(task, episodes, seed, policy):
+def evaluate(task, episodes, seed, policy, expert_style='teleoperator'):
     """Return (policy name, returns, successes or None) of 'expert' or 'random' on the task."""
     env = make_task(task)
     env.action_space.seed(seed)
-    expert = make_expert(task, env) if policy == 'expert' else None
+    expert = make_expert(task, env, expert_style) if policy == 'expert' else None
     name = type(expert).__name__ if expert else 'uniform random'
     # The expert's own stream, as the recorder draws it: default_rng(seed) would repeat the env's.
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
@@ -138,11 +138,12 @@ def _stats(values):
     return (float(np.mean(values)), float(np.std(values))) if values else (None, None)
 
 
-def run(task, episodes, seed, raw_steps, bridge_steps, domain_id):
+def run(task, episodes, seed, raw_steps, bridge_steps, domain_id, expert_style='teleoperator'):
     """Measure and return the report (dict)."""
-    report = {'task': task, 'episodes': episodes, 'seed': seed}
+    report = {'task': task, 'episodes': episodes, 'seed': seed, 'expert_style': expert_style}
     try:
-        report['expert'], returns, successes = evaluate(task, episodes, seed, 'expert')
+        report['expert'], returns, successes = evaluate(task, episodes, seed, 'expert',
+                                                        expert_style)
     except ValueError as err:  # no expert for this task yet
         returns, successes = [], None
         report['expert'], report['note'] = None, f'{err}; only the random policy is evaluated'
@@ -176,11 +177,13 @@ def main(argv=None) -> int:
                         help='lockstep round trips timed through the bridge (0: skip)')
     parser.add_argument('--domain-id', type=int, default=100 + os.getpid() % 100,
                         help='ROS domain of the bridge and its client (default 100 + pid %% 100)')
+    parser.add_argument('--expert-style', choices=sorted(EXPERT_STYLES), default='teleoperator',
+                        help="push's demonstrator (record-demos --expert-style)")
     parser.add_argument('--json', action='store_true', help='JSON object as the last line')
     args = parser.parse_args(argv)
     try:
         report = run(args.task, args.episodes, args.seed, args.raw_steps, args.bridge_steps,
-                     args.domain_id)
+                     args.domain_id, args.expert_style)
     except RuntimeError as err:
         print(f'bench expert: error: {err}', file=sys.stderr)
         return 1

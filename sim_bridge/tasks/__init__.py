@@ -12,7 +12,7 @@ from sim_bridge.tasks import push
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.policy_expert import PolicyExpert
 from sim_bridge.tasks.push import PushTask
-from sim_bridge.tasks.push_expert import PushExpert
+from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
 
 DEFAULT_TASK = 'push'
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
@@ -37,14 +37,20 @@ def make_task(name: str, seed: int | None = None):
     return env
 
 
-def make_expert(name: str, env):
+def make_expert(name: str, env, style: str = 'teleoperator'):
     """
     Return the task's expert (reset(rng), act(obs) -> [-1, 1]^d) for demonstrations.
 
-    Raises ValueError where no expert exists, saying what to pass instead.
+    ``style`` picks push's demonstrator (push_expert.EXPERT_STYLES); the trained locomotion
+    experts have one. Raises ValueError where no expert exists, saying what to pass instead.
     """
+    if style not in EXPERT_STYLES:
+        raise ValueError(f'unknown expert style {style!r}; known: {", ".join(EXPERT_STYLES)}')
     if name == 'push':
-        return PushExpert(env.unwrapped)
+        return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
+    if style != 'teleoperator':
+        raise ValueError(f"expert style {style!r} is push's; the {name} expert is a trained "
+                         f'policy with none')
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
         return PolicyExpert(weights.read_bytes())

@@ -15,6 +15,12 @@ comfortable elbow/wrist posture. Phases:
 
 Human-like traits: low-pass Gaussian noise on the unit action, occasional short pauses and a
 per-episode pre-push stand-off.
+
+Two styles (``EXPERT_STYLES``, ``make_expert(..., style=)``, ``record-demos --expert-style``):
+'teleoperator', the demonstrator of the bundled bags, keeps the phase above with hysteresis and
+draws its stand-off and push speed per episode, none of which is in the observation; 'markov'
+acts on the current observation alone (the phase from the geometry at every step, the middle
+of those ranges, white noise), keeping the pauses and the two ways round the puck.
 """
 
 import numpy as np
@@ -27,6 +33,12 @@ HOLD_DISTANCE = 0.012  # stop pushing when the puck is this close to the goal ce
 RESUME_DISTANCE = 0.022  # resume if the puck drifts out again
 NULL_POSTURE = np.array([1.4, 1.0])  # comfortable elbow and wrist angles, rad
 NULL_GAIN = 1.0  # 1/s, pull towards NULL_POSTURE in the Jacobian's null space
+STANDOFF_RANGE = (0.012, 0.03)  # m beyond contact, the teleoperator's per-episode stand-off
+PUSH_SPEED_RANGE = (0.10, 0.14)  # m/s, the teleoperator's per-episode push speed
+MARKOV_STANDOFF = 0.021  # m, the middle of STANDOFF_RANGE
+MARKOV_PUSH_SPEED = 0.12  # m/s, the middle of PUSH_SPEED_RANGE
+MARKOV_HOLD_DISTANCE = 0.02  # markov style: hold while the puck is this close to the goal
+EXPERT_STYLES = {'teleoperator': {}, 'markov': {'noise_smoothing': 0.0, 'memory': False}}
 
 
 def _rotate(vector, angle):
@@ -44,23 +56,31 @@ class PushExpert:
     Noisy scripted teleoperator for ``PushTask``; ``act`` maps an observation to [-1, 1]^3.
 
     ``turn`` is the way round the puck drawn for the episode: +1 counter-clockwise, -1
-    clockwise. Everything random comes from the generator given to ``reset``.
+    clockwise. Everything random comes from the generator given to ``reset``. ``memory``
+    False is the 'markov' style's geometry-decided phase with a fixed stand-off and speed.
     """
 
-    def __init__(self, env, rng=None, noise_std=0.08, noise_smoothing=0.7, pause_prob=0.02):
+    def __init__(self, env, rng=None, noise_std=0.08, noise_smoothing=0.7, pause_prob=0.02,
+                 memory=True):
         """Keep the env's action bounds and the noise settings; draw the first episode."""
         self._bounds = env.unwrapped.action_bounds
         self.noise_std = noise_std
         self.noise_smoothing = noise_smoothing
         self.pause_prob = pause_prob
+        self.memory = memory
         self.reset(rng)
 
     def reset(self, rng=None):
         """Start a new episode; ``rng`` is a numpy Generator, an int seed or None."""
         self._rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.turn = 1.0 if self._rng.random() < 0.5 else -1.0  # +1: counter-clockwise
-        self._standoff = CONTACT_DISTANCE + self._rng.uniform(0.012, 0.03)
-        self._push_speed = self._rng.uniform(0.10, 0.14)
+        # Drawn in both styles, so that they consume the generator alike.
+        standoff = self._rng.uniform(*STANDOFF_RANGE)
+        push_speed = self._rng.uniform(*PUSH_SPEED_RANGE)
+        if not self.memory:
+            standoff, push_speed = MARKOV_STANDOFF, MARKOV_PUSH_SPEED
+        self._standoff = CONTACT_DISTANCE + standoff
+        self._push_speed = push_speed
         self._phase = 'approach'
         self._hold_point = np.zeros(2)
         self._noise = np.zeros(3)
@@ -84,6 +104,8 @@ class PushExpert:
         return np.clip(unit + self._noise, -1.0, 1.0).astype(np.float32)
 
     def _fingertip_velocity(self, tip, puck, goal):
+        if not self.memory:
+            return self._markov_velocity(tip, puck, goal)
         to_goal = goal - puck
         distance = np.linalg.norm(to_goal)
         if self._phase == 'hold':
@@ -104,10 +126,30 @@ class PushExpert:
             if along > self._standoff + 0.02 or abs(lateral) > 0.8 * CONTACT_DISTANCE:
                 self._phase = 'approach'
             else:
-                speed = float(np.clip(2.0 * distance, 0.03, self._push_speed))
                 normal = np.array([-direction[1], direction[0]])
-                return speed * direction - 6.0 * lateral * normal
+                return self._push_velocity(distance, direction, lateral, normal)
         return self._approach_velocity(tip, puck, direction)
+
+    def _markov_velocity(self, tip, puck, goal):
+        """Hold near the goal, push when behind the puck, else approach: no phase kept."""
+        to_goal = goal - puck
+        distance = np.linalg.norm(to_goal)
+        if distance < MARKOV_HOLD_DISTANCE:
+            away = (tip - puck) / max(np.linalg.norm(tip - puck), 1e-6)
+            return 4.0 * (puck + (CONTACT_DISTANCE + 0.04) * away - tip)
+        direction = to_goal / max(distance, 1e-6)
+        rel = tip - puck
+        along = -np.dot(rel, direction)
+        normal = np.array([-direction[1], direction[0]])
+        lateral = np.dot(rel, normal)
+        if 0.0 < along <= self._standoff + 0.01 and abs(lateral) <= 0.5 * CONTACT_DISTANCE:
+            return self._push_velocity(distance, direction, lateral, normal)
+        return self._approach_velocity(tip, puck, direction)
+
+    def _push_velocity(self, distance, direction, lateral, normal):
+        """Along the puck-goal line, slowing near the goal, steering to stay behind the puck."""
+        speed = float(np.clip(2.0 * distance, 0.03, self._push_speed))
+        return speed * direction - 6.0 * lateral * normal
 
     def _approach_velocity(self, tip, puck, direction):
         rel = tip - puck
@@ -124,7 +166,7 @@ class PushExpert:
             target = puck + radius * _rotate(bearing, turn * min(np.deg2rad(50.0), left))
         else:
             target = puck - self._standoff * direction
-            if np.linalg.norm(target - tip) < 0.012:
+            if self.memory and np.linalg.norm(target - tip) < 0.012:
                 self._phase = 'push'
         velocity = 5.0 * (target - tip)
         speed = np.linalg.norm(velocity)
