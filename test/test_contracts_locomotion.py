@@ -162,7 +162,7 @@ def test_recorded_bag_imports_with_the_experts_observations_and_actions(
     # The recorder rolls out make_expert's policy; an untrained network stands in for the SAC
     # expert (its mode is a deterministic, input-sensitive function of the observation).
     expert = _untrained_expert(task)
-    monkeypatch.setattr(recorder, 'make_expert', lambda name, env: expert)
+    monkeypatch.setattr(recorder, 'make_expert', lambda name, env, style: expert)
     bag = tmp_path / f'{task}_demos_mcap'
     assert recorder.main(['--task', task, '--episodes', str(episodes), '-o', str(bag),
                           '--start-time', '1700000000', '--quiet']) == 0, capsys.readouterr()
