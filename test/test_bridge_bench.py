@@ -30,3 +30,12 @@ def test_task_without_expert_evaluates_random_only(tmp_path, capsys, monkeypatch
     assert 'no expert for task' in out[0] and 'expert_success' not in report
     assert isinstance(report['random_return'], float)
     assert report['bridge_lockstep_steps_per_s'] is None
+
+
+def test_a_style_the_task_expert_lacks_is_an_error(capsys):
+    # A trained locomotion expert has no 'markov' style: an error, not a random-only report.
+    assert main(['expert', '--task', 'hopper', '--expert-style', 'markov', '--episodes', '1',
+                 '--raw-steps', '10', '--bridge-steps', '0', '--json']) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ''
+    assert "expert style 'markov' is push's" in captured.err

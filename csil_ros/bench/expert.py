@@ -22,7 +22,8 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
-from sim_bridge.tasks import DEFAULT_TASK, EXPERT_STYLES, make_expert, make_task, TASK_NAMES
+from sim_bridge.tasks import (check_expert_style, DEFAULT_TASK, EXPERT_STYLES, make_expert,
+                              make_task, TASK_NAMES)
 from std_msgs.msg import Float64MultiArray, String
 
 
@@ -181,6 +182,11 @@ def main(argv=None) -> int:
                         help="push's demonstrator (record-demos --expert-style)")
     parser.add_argument('--json', action='store_true', help='JSON object as the last line')
     args = parser.parse_args(argv)
+    try:
+        check_expert_style(args.task, args.expert_style)
+    except ValueError as err:  # a style the task's expert lacks: nothing to evaluate
+        print(f'bench expert: error: {err}', file=sys.stderr)
+        return 1
     try:
         report = run(args.task, args.episodes, args.seed, args.raw_steps, args.bridge_steps,
                      args.domain_id, args.expert_style)

@@ -37,6 +37,21 @@ def make_task(name: str, seed: int | None = None):
     return env
 
 
+def check_expert_style(name: str, style: str) -> str:
+    """
+    Return ``style`` if task ``name``'s expert has it, else raise ValueError saying why.
+
+    Push's demonstrator has the styles of push_expert.EXPERT_STYLES; a trained locomotion
+    expert is one policy, so only the default 'teleoperator' (the bundled bags') names it.
+    """
+    if style not in EXPERT_STYLES:
+        raise ValueError(f'unknown expert style {style!r}; known: {", ".join(EXPERT_STYLES)}')
+    if name != 'push' and style != 'teleoperator':
+        raise ValueError(f"expert style {style!r} is push's; the {name} expert is a trained "
+                         f'policy with none')
+    return style
+
+
 def make_expert(name: str, env, style: str = 'teleoperator'):
     """
     Return the task's expert (reset(rng), act(obs) -> [-1, 1]^d) for demonstrations.
@@ -44,13 +59,9 @@ def make_expert(name: str, env, style: str = 'teleoperator'):
     ``style`` picks push's demonstrator (push_expert.EXPERT_STYLES); the trained locomotion
     experts have one. Raises ValueError where no expert exists, saying what to pass instead.
     """
-    if style not in EXPERT_STYLES:
-        raise ValueError(f'unknown expert style {style!r}; known: {", ".join(EXPERT_STYLES)}')
+    check_expert_style(name, style)
     if name == 'push':
         return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
-    if style != 'teleoperator':
-        raise ValueError(f"expert style {style!r} is push's; the {name} expert is a trained "
-                         f'policy with none')
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
         return PolicyExpert(weights.read_bytes())
