@@ -31,13 +31,16 @@ import argparse
 import sys
 import time
 
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
+from csil_ros.nodes.startup import (construct, dump_stacks_on_sigusr1, spin_until_stopped,
+                                    StopSignals)
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import ParameterException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from sim_bridge.messages import (COMMAND, command_values, diagnostics_message, DIAGNOSTICS_TOPIC,
                                  EVENT, event_message, QOS, StateMessages)
@@ -260,9 +263,10 @@ def main(argv=None):
         epilog=_parameter_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
     dump_stacks_on_sigusr1()
-    rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
+    stop = StopSignals()  # SIGINT and SIGTERM: startup.py says why not rclpy's handlers
     try:  # a refused start destroys its half-made node first (startup.py) and exits at once
-        node = construct(SimBridgeNode)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = construct(SimBridgeNode, stop)
     except (ValueError, ParameterException) as err:  # a bad parameter value or task name
         print(f'sim_bridge: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()
@@ -270,9 +274,12 @@ def main(argv=None):
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        spin_until_shutdown(lambda: rclpy.spin(node))
+        spin_until_stopped(executor, stop)
     finally:
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -20,6 +20,7 @@ from rclpy.executors import SingleThreadedExecutor
 
 REPO = Path(__file__).resolve().parents[1]
 DRAIN_CALLBACKS = 200  # at most this many queued callbacks are run after a deadline
+STACK_DUMP_WAIT_S = 1.0  # a process that outlived its stop has this long to print its stacks
 
 
 def status_values(status):
@@ -116,6 +117,10 @@ class NodeProcess:
         try:
             return self.process.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
+            # Every node dumps its threads' stacks on SIGUSR1 (startup.py): the output then
+            # says where a node that ignored its stop was.
+            self.process.send_signal(signal.SIGUSR1)
+            time.sleep(STACK_DUMP_WAIT_S)
             self.process.kill()
             self.process.wait(timeout=10.0)
             return None

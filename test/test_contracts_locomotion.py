@@ -24,7 +24,8 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sim_bridge import recorder
 from sim_bridge.messages import command_message, StateMessages
-from sim_bridge.tasks import make_task, PolicyExpert
+from sim_bridge.tasks import make_task
+from sim_bridge.tasks.policy_expert import PolicyExpert
 from std_msgs.msg import Float64MultiArray
 import torch
 import yaml

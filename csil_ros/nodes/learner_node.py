@@ -19,7 +19,6 @@ run_dir/diverged.json with the error, which the sample-efficiency harness record
 
 import argparse
 from pathlib import Path
-import signal
 import sys
 import threading
 import time
@@ -39,7 +38,8 @@ from csil_ros.nodes.messages import (bytes_from_message, bytes_message, DEMONSTR
                                      rows_from_message, STATUS_QOS, STREAM_HEADER, STREAM_QOS,
                                      WEIGHTS_TOPIC)
 from csil_ros.nodes.parameters import declare, help_text
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1
+from csil_ros.nodes.startup import (construct, dump_stacks_on_sigusr1, spin_until_stopped,
+                                    StopSignals)
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -270,9 +270,10 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
     dump_stacks_on_sigusr1()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()  # SIGINT and SIGTERM: startup.py says why not rclpy's handlers
     try:  # a refused start destroys its half-made node first (startup.py) and exits at once
-        node = construct(LearnerNode)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = construct(LearnerNode, stop)
     except (ValueError, OSError, ParameterException, RuntimeError) as err:
         print(f'learner: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()
@@ -280,17 +281,12 @@ def main(argv=None):
     except KeyboardInterrupt:  # no worker yet: nothing to save
         rclpy.try_shutdown()
         return 0
-    # Our own handlers from here: a signal only sets the event, so the worker is stopped and
-    # the final checkpoint written while the context (and the weights publisher) still works.
-    # Not before: a start that hangs, or a refused one still tearing down, would ignore both.
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    # From here a signal only sets the flag, so the worker is stopped and the final checkpoint
+    # written while the context (and the weights publisher) still works.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        while not stop.is_set() and not node.failed():
-            executor.spin_once(timeout_sec=0.1)
+        spin_until_stopped(executor, stop, done=node.failed)
     finally:
         code = node.shutdown()
         executor.shutdown()

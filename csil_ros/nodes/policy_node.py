@@ -65,13 +65,15 @@ from csil_ros.nodes.policy_diagnostics import PolicyDiagnostics
 from csil_ros.nodes.policy_parameters import PARAMETERS, SWAP_POINTS, TRIGGERS
 from csil_ros.nodes.policy_weights import WeightsReceiver
 from csil_ros.nodes.safety import CommandGuard
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
+from csil_ros.nodes.startup import (construct, dump_stacks_on_sigusr1, spin_until_stopped,
+                                    StopSignals)
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from sim_bridge.messages import command_message, QOS, stamp_ns
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
@@ -393,9 +395,10 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
     dump_stacks_on_sigusr1()
-    rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
+    stop = StopSignals()  # SIGINT and SIGTERM: startup.py says why not rclpy's handlers
     try:  # a refused start destroys its half-made node first (startup.py) and exits at once
-        node = construct(PolicyNode)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = construct(PolicyNode, stop)
     except (ValueError, OSError, ContractError, ParameterException) as err:
         print(f'policy: error: {err}', file=sys.stderr)
         rclpy.try_shutdown()
@@ -406,7 +409,7 @@ def main(argv=None):
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        spin_until_shutdown(executor.spin)
+        spin_until_stopped(executor, stop)
     finally:
         executor.shutdown()
         node.destroy_node()

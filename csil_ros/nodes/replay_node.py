@@ -19,7 +19,6 @@ csil_ros/nodes/README.md.
 """
 
 import argparse
-import signal
 import sys
 import time
 import uuid
@@ -32,13 +31,16 @@ from csil_ros.importer.reader import BagError
 from csil_ros.nodes import messages
 from csil_ros.nodes.parameters import declare, descriptor, help_text
 from csil_ros.nodes.paths import config_file, data_path, package_roots
-from csil_ros.nodes.startup import construct, dump_stacks_on_sigusr1, spin_until_shutdown
+from csil_ros.nodes.startup import (construct, dump_stacks_on_sigusr1, spin_until_stopped,
+                                    StopSignals)
 from csil_ros.store import StoreCorruption, StoreError, TransitionStore, valid_ids
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 
@@ -345,9 +347,10 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.parse_args(remove_ros_args(args)[1:])  # only --help: the rest are ROS arguments
     dump_stacks_on_sigusr1()
-    rclpy.init(args=args)  # installs the SIGINT and SIGTERM handlers that end spin()
+    stop = StopSignals()  # SIGINT and SIGTERM: startup.py says why not rclpy's handlers
     try:  # a refused start destroys its half-made node first (startup.py) and exits at once
-        node = construct(ReplayNode)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = construct(ReplayNode, stop)
     except (ValueError, OSError, ParameterException, ContractError, BagError, ImportFailed,
             StoreError, StoreCorruption) as err:
         print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
@@ -356,19 +359,15 @@ def main(argv=None):
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-
-    def spin():
-        try:
-            rclpy.spin(node)
-        finally:
-            # The signal that ended spin() may still raise KeyboardInterrupt at the next Python
-            # instruction, and a second signal would: neither may cut the store's close short.
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-    spin_until_shutdown(spin)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        spin_until_stopped(executor, stop)
+    finally:
+        stop.ignore()  # a second signal may not cut the store's close short
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
     return 0
 
 

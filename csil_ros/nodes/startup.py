@@ -12,25 +12,33 @@ once, in the order a clean stop uses.
 `dump_stacks_on_sigusr1`: `kill -USR1 <pid>` prints every thread's Python stack to stderr and
 the node runs on, for a node that seems stuck.
 
-`spin_until_shutdown`: runs a node's spin until SIGINT, SIGTERM or an external shutdown, and
-counts a message take that fails in the race with that shutdown as the clean stop it is.
+`StopSignals` and `spin_until_stopped`: every node's SIGINT and SIGTERM, from main()'s start,
+with rclpy's own handlers left out (`rclpy.init(signal_handler_options=NO)`), for two faults
+seen here. Under rclpy's, SIGINT raises KeyboardInterrupt at whatever bytecode runs next, also
+inside rclpy's executor: it surfaced as a RuntimeError from a message's conversion (CI stop 15)
+and as a half-made Task's "Exception ignored" traceback at a policy node's stop (1 in 4 runs of
+test_policy_node.py here, with a training run beside it; CI stop 27 saw a bridge not stop).
+And a node started with SIGINT ignored (a background job of a non-interactive shell: `cmd &`,
+nohup) has no Python SIGINT handler: a SIGINT during its start was lost and the node ran on (8
+of 80 bridges signalled 3-8 s after their start; all 8 signals came in the start), or, just
+after rclpy.init, ended it with a traceback (test_node_startup.py has the case).
+Here a signal during the start raises KeyboardInterrupt, as Python's default
+does, and main() exits 0; a signal while spinning only sets the flag, and the spin returns
+within SPIN_PERIOD_S.
 """
 
 import faulthandler
 import signal
 import sys
-import time
 from typing import Callable, Optional
 
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 
-# How long a failed take waits for the shutdown it may be racing. rclpy's signal handler wakes
-# the executor before it shuts the context down, on its own thread: CI saw the policy node's
-# take fail with rclpy.ok() still True (stop 15). Milliseconds suffice; a real fault waits this.
-SHUTDOWN_GRACE_S = 2.0
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# The longest a spin waits before it checks the flag: without rclpy's handlers nothing wakes
+# the wait set on a signal. 0.1 s as the learner has always used; a stop needs no less.
+SPIN_PERIOD_S = 0.1
 
 
 def dump_stacks_on_sigusr1() -> None:
@@ -38,38 +46,48 @@ def dump_stacks_on_sigusr1() -> None:
     faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
 
-def spin_until_shutdown(spin: Callable[[], None], context: Optional[Context] = None,
-                        grace_s: float = SHUTDOWN_GRACE_S) -> None:
-    """Run spin() to its end by a signal or shutdown; re-raise a fault that is neither."""
+class StopSignals:
+    """SIGINT and SIGTERM handlers: KeyboardInterrupt during the start, a flag once spinning."""
+
+    def __init__(self):
+        """Install the handlers (over an inherited SIG_IGN too: ros2 launch stops with SIGINT)."""
+        self.received = None  # the number of the first signal, None until one arrives
+        self.started = False  # set by construct once the node is made: a signal raises nothing
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self._handle)
+
+    def __bool__(self) -> bool:
+        return self.received is not None
+
+    def _handle(self, signum, frame):
+        if self.received is None:
+            self.received = signum
+        if not self.started:
+            raise KeyboardInterrupt  # the start stops where it is; main() exits 0
+
+    def ignore(self) -> None:
+        """Ignore both signals from now on: what follows (closing a store) must not be cut."""
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+
+
+def spin_until_stopped(executor: Executor, stop: StopSignals,
+                       done: Callable[[], bool] = lambda: False) -> None:
+    """Spin `executor` until a stop signal, done(), or a shutdown of its context."""
     try:
-        spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop and not done() and executor.context.ok():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+    except ExternalShutdownException:  # rclpy.try_shutdown() from elsewhere: a clean stop
         pass
-    except RuntimeError:
-        # rclpy can take a message after the shutdown signal and fail converting it (seen under
-        # load here, and ros/joint_state_publisher#117): a clean stop, unless still running.
-        if not _shut_down_within(grace_s, context):
-            raise
 
 
-def _shut_down_within(timeout_s: float, context: Optional[Context]) -> bool:
-    """Whether the context is (or within timeout_s becomes) shut down."""
-    deadline = time.monotonic() + timeout_s
-    try:
-        while rclpy.ok(context=context):
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-    except KeyboardInterrupt:  # the signal itself, arriving while we wait for its shutdown
-        pass
-    return True
-
-
-def construct(node_class, **kwargs) -> Node:
+def construct(node_class, stop: Optional[StopSignals] = None, **kwargs) -> Node:
     """Return node_class(**kwargs); if it raises, destroy what rclpy made for it, then raise."""
     node = node_class.__new__(node_class)
     try:
         node.__init__(**kwargs)
+        if stop is not None:  # still inside the try: a signal up to here is a destroyed start
+            stop.started = True
     except BaseException:
         if hasattr(node, 'handle'):  # rclpy made the rcl node
             _destroy(node)

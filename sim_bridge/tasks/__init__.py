@@ -10,7 +10,6 @@ from pathlib import Path
 
 from sim_bridge.tasks import push
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
-from sim_bridge.tasks.policy_expert import PolicyExpert
 from sim_bridge.tasks.push import PushTask
 from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
 
@@ -64,6 +63,9 @@ def make_expert(name: str, env, style: str = 'teleoperator'):
         return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
+        # Imported here: torch is 3.6 of the bridge node's 4.9 s of imports, and the bridge
+        # never makes an expert (a SIGINT in a start that long was lost: nodes/startup.py).
+        from sim_bridge.tasks.policy_expert import PolicyExpert
         return PolicyExpert(weights.read_bytes())
     raise ValueError(f'no expert for task {name!r} yet (no {weights}): train one with '
                      f'`csil-ros train-expert --task {name}`, or pass a demonstration set '
