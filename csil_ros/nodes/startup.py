@@ -19,9 +19,9 @@ inside rclpy's executor: it surfaced as a RuntimeError from a message's conversi
 and as a half-made Task's "Exception ignored" traceback at a policy node's stop (1 in 4 runs of
 test_policy_node.py here, with a training run beside it; CI stop 27 saw a bridge not stop).
 And a node started with SIGINT ignored (a background job of a non-interactive shell: `cmd &`,
-nohup) has no Python SIGINT handler: a SIGINT during its start was lost and the node ran on (8
-of 80 bridges signalled 3-8 s after their start; all 8 signals came in the start), or, just
-after rclpy.init, ended it with a traceback (test_node_startup.py has the case).
+nohup) has no Python SIGINT handler: a SIGINT during its start was lost and the node ran on (9
+of 38 bridges signalled 3-8 s after their start; each signal came 0.3-1.9 s before the end of
+its start), or, just after rclpy.init, ended it with a traceback (test_node_startup.py has it).
 Here a signal during the start raises KeyboardInterrupt, as Python's default
 does, and main() exits 0; a signal while spinning only sets the flag, and the spin returns
 within SPIN_PERIOD_S.
