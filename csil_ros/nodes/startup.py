@@ -22,9 +22,8 @@ And a node started with SIGINT ignored (a background job of a non-interactive sh
 nohup) has no Python SIGINT handler: a SIGINT during its start was lost and the node ran on (9
 of 38 bridges signalled 3-8 s after their start; each signal came 0.3-1.9 s before the end of
 its start), or, just after rclpy.init, ended it with a traceback (test_node_startup.py has it).
-Here a signal during the start raises KeyboardInterrupt, as Python's default
-does, and main() exits 0; a signal while spinning only sets the flag, and the spin returns
-within SPIN_PERIOD_S.
+Here a signal during the start raises KeyboardInterrupt, as Python's default does, and main()
+exits 0; a signal while spinning only sets the flag, and the spin returns within SPIN_PERIOD_S.
 """
 
 import faulthandler
