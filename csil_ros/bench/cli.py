@@ -27,6 +27,8 @@ BENCHMARKS = {
                           'methods x tasks x demos x seeds through the node suite, resumable'),
     'first-updates': ('csil_ros.bench.first_updates',
                       'what the first online updates do to a BC policy, per actor warmup'),
+    'paired-eval': ('csil_ros.bench.paired_evaluation',
+                    'pi_BC against the finetuned actor on the same episodes, by demo distance'),
     'reward-alignment': ('csil_ros.bench.reward_alignment',
                          'does the coherent reward order episodes as the task score does'),
     'figure2': ('csil_ros.bench.figure2',

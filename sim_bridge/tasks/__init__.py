@@ -8,14 +8,17 @@ gymnasium.Env whose actions are in [-1, 1] and which exposes ``action_bounds``,
 
 from pathlib import Path
 
-from sim_bridge.tasks import push
+import numpy as np
+from sim_bridge.tasks import push, reach
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.push import PushTask
 from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
+from sim_bridge.tasks.reach import ReachTask
+from sim_bridge.tasks.reach_expert import ReachExpert
 
 DEFAULT_TASK = 'push'
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
-TASK_NAMES = ('push',) + tuple(GYM_IDS)
+TASK_NAMES = ('push', 'reach') + tuple(GYM_IDS)
 
 
 def make_task(name: str, seed: int | None = None):
@@ -26,6 +29,8 @@ def make_task(name: str, seed: int | None = None):
     """
     if name == 'push':
         env = PushTask()
+    elif name == 'reach':
+        env = ReachTask()
     elif name in GYM_IDS:
         env = LocomotionTask(name)
     else:
@@ -61,6 +66,8 @@ def make_expert(name: str, env, style: str = 'teleoperator'):
     check_expert_style(name, style)
     if name == 'push':
         return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
+    if name == 'reach':
+        return ReachExpert(env.unwrapped)
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
         # Imported here: torch is 3.6 of the bridge node's 4.9 s of imports, and the bridge
@@ -77,11 +84,32 @@ def episode_outcome(name: str, episode: dict) -> str:
     Return how an episode of task ``name`` ended: its failure mode, or 'success'.
 
     ``episode`` has 'observations' (the reset one first) and 'terminal'
-    (reference/rollouts.run_episode). Push: ``push.episode_outcome``; the locomotion tasks end
-    early only when the robot falls (or leaves its healthy range): 'fell', else 'time limit'.
+    (reference/rollouts.run_episode). Push and reach: their module's ``episode_outcome``; the
+    locomotion tasks end early only when the robot falls (or leaves its healthy range): 'fell',
+    else 'time limit'.
     """
     if name == 'push':
         return push.episode_outcome(episode['observations'])
+    if name == 'reach':
+        return reach.episode_outcome(episode['observations'])
     if name in GYM_IDS:
         return 'fell' if episode['terminal'] else 'time limit'
+    raise ValueError(f'unknown task {name!r}; known tasks: {", ".join(TASK_NAMES)}')
+
+
+def episode_parameters(name: str, observation):
+    """
+    Return what sets an episode of task ``name`` apart, read from its reset observation.
+
+    Push: the goal's offset from the puck (m); reach: the target (m). The locomotion tasks
+    start from one pose plus small noise and return None. ``bench paired-eval`` splits episodes
+    by how far these are from the nearest demonstration's.
+    """
+    observation = np.asarray(observation, dtype=np.float64)
+    if name == 'push':
+        return observation[push.OBS_GOAL_FROM_PUCK]
+    if name == 'reach':
+        return observation[reach.OBS_TARGET]
+    if name in GYM_IDS:
+        return None
     raise ValueError(f'unknown task {name!r}; known tasks: {", ".join(TASK_NAMES)}')

@@ -1,0 +1,82 @@
+"""Tests of the 'reach' task (push's arm, no puck) and its scripted teleoperator."""
+
+import numpy as np
+import pytest
+from sim_bridge.tasks import episode_outcome, episode_parameters, make_expert, make_task, push
+from sim_bridge.tasks import reach
+
+
+def _expert_episode(env, seed):
+    expert = make_expert('reach', env)
+    expert.reset(seed)
+    obs, _ = env.reset(seed=seed)
+    observations, info = [obs], {}
+    for _ in range(env.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        observations.append(obs)
+        assert not terminated
+    assert truncated
+    return np.stack(observations), info
+
+
+def test_spaces_layout_and_reset_distribution():
+    env = make_task('reach', seed=0)
+    assert env.action_space.shape == (3,) and env.observation_space.shape == (reach.OBS_DIM,)
+    assert env.joint_names == push.JOINT_NAMES and env.max_episode_steps == 100
+    for seed in range(30):
+        obs, _ = env.reset(seed=seed)
+        low, high = reach.JOINT_RESET_RANGES.T
+        assert np.all(obs[reach.OBS_JOINT_POS] >= low) and np.all(obs[reach.OBS_JOINT_POS] <= high)
+        target, tip = obs[reach.OBS_TARGET], obs[reach.OBS_FINGERTIP]
+        assert tip == pytest.approx(push.forward_kinematics(obs[reach.OBS_JOINT_POS]), abs=1e-5)
+        assert obs[reach.OBS_TARGET_FROM_TIP] == pytest.approx(target - tip, abs=1e-6)
+        radius = np.linalg.norm(target)
+        assert reach.TARGET_RADIUS_RANGE[0] <= radius <= reach.TARGET_RADIUS_RANGE[1] + 1e-6
+        assert np.linalg.norm(target - tip) >= reach.MIN_START_DISTANCE - 1e-6
+        assert episode_parameters('reach', obs) == pytest.approx(target)
+
+
+def test_same_seed_same_trajectory():
+    actions = np.random.default_rng(0).uniform(-1, 1, (50, 3)).astype(np.float32)
+    runs = []
+    for _ in range(2):
+        env = make_task('reach')
+        obs, _ = env.reset(seed=5)
+        runs.append([obs] + [env.step(a)[0] for a in actions])
+    assert np.array_equal(np.stack(runs[0]), np.stack(runs[1]))
+
+
+def test_expert_succeeds_and_never_touches_the_parked_puck():
+    env = make_task('reach')
+    outcomes = []
+    for seed in range(20):
+        observations, info = _expert_episode(env, seed)
+        outcomes.append(episode_outcome('reach', {'observations': observations,
+                                                  'terminal': False}))
+        assert (outcomes[-1] == 'success') == info['success']
+        assert env.robot_state()['object_pose'][0][:2] == pytest.approx(reach.PARKED_PUCK)
+    assert outcomes.count('success') >= 19  # the issue asks >= 95 % of a scripted expert
+
+
+def test_expert_draws_both_postures_and_pauses():
+    env = make_task('reach')
+    expert = make_expert('reach', env)
+    postures = set()
+    for seed in range(20):
+        expert.reset(seed)
+        postures.add(tuple(expert._posture))
+    assert len(postures) == 2  # two ways to hold the same fingertip position
+    observations, _ = _expert_episode(env, 3)
+    assert np.linalg.norm(observations[-1][reach.OBS_JOINT_VEL]) < 0.5  # it holds still
+
+
+def test_a_random_policy_rarely_succeeds():
+    env = make_task('reach', seed=0)
+    rng = np.random.default_rng(0)
+    successes = 0
+    for seed in range(20):
+        env.reset(seed=seed)
+        for _ in range(env.max_episode_steps):
+            _, _, _, _, info = env.step(rng.uniform(-1, 1, 3))
+        successes += info['success']
+    assert successes <= 2
