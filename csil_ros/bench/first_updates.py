@@ -31,6 +31,7 @@ from csil_ros.bench.sample_efficiency_runs import (learning_overrides, normalise
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.stop_request import RunStopped
 from csil_ros.reference.loop import ReferenceRun, run
+from sim_bridge.tasks import SUCCESS_TASKS
 import torch
 
 NO_PERIODIC = 10 ** 12  # eval_every / checkpoint_every: only the evaluation at each count
@@ -109,7 +110,7 @@ def plot(path: Path, report: dict, overrides=()) -> None:
     ax.axhline(report['bc_score'], color='k', linestyle='--', label='BC')
     ax.set_xscale('log')
     save_figure(fig, ax, path, 'actor updates from BC',
-                'success rate' if report['task'] == 'push' else 'normalised return',
+                'success rate' if report['task'] in SUCCESS_TASKS else 'normalised return',
                 f'{report["task"]}, {report["demos"]} demos, seed {report["seed"]}: the first '
                 f'updates, {report["eval_episodes"]} evaluation episodes', overrides)
 

@@ -8,6 +8,7 @@ import matplotlib
 
 matplotlib.use('Agg')  # files only
 import matplotlib.pyplot as plt  # noqa: E402
+from sim_bridge.tasks import SUCCESS_TASKS  # noqa: E402
 
 
 def seed_notes(cell: dict) -> list:
@@ -60,7 +61,7 @@ def plot_cell(path: Path, task: str, demos: int, cells: dict, overrides=()) -> N
         name = f'BC {kind}' if len(bc_levels) > 1 else 'BC'
         ax.axhline(level, color='black', linestyle=style, label=f'{name} ({level:.2f})')
     save_figure(fig, ax, path, 'environment steps',
-                'success rate' if task == 'push' else 'normalised return',
+                'success rate' if task in SUCCESS_TASKS else 'normalised return',
                 f'{task}, {demos} demonstrations: median and quartiles over seeds', overrides)
 
 
@@ -97,5 +98,5 @@ def plot_by_demos(path: Path, task: str, cells: list, overrides=()) -> None:
                   [f'{demos}\n' + ', '.join(f'{end / 1000:g}k' for end in ends[demos]) + ' steps'
                    for demos in counts])
     save_figure(fig, ax, path, 'demonstrations (and collected steps at the final evaluation)',
-                'final success rate' if task == 'push' else 'final normalised return',
+                'final success rate' if task in SUCCESS_TASKS else 'final normalised return',
                 f'{task}: final score, median and quartiles over seeds', overrides)

@@ -21,7 +21,7 @@ from csil_ros.importer.cli import import_demonstrations
 from csil_ros.nodes.learner_parameters import run_paths
 from csil_ros.nodes.paths import config_file, data_path
 from csil_ros.reference.loop import ReferenceConfig, run
-from sim_bridge.tasks import EXPERT_DIR
+from sim_bridge.tasks import EXPERT_DIR, SUCCESS_TASKS
 import yaml
 
 SETTINGS = 'settings.json'  # a results folder's overrides (record_settings)
@@ -81,7 +81,7 @@ def record_settings(results: Path, overrides: list, no_run: bool) -> list:
 
 def normaliser(task: str):
     """Return a function from a raw evaluation row to the task's score."""
-    if task == 'push':
+    if task in SUCCESS_TASKS:
         return lambda row: row['eval_success_rate']
     record = EXPERT_DIR / f'{task}.json'
     if not record.is_file():

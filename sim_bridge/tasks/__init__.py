@@ -19,6 +19,7 @@ from sim_bridge.tasks.reach_expert import ReachExpert
 DEFAULT_TASK = 'push'
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
 TASK_NAMES = ('push', 'reach') + tuple(GYM_IDS)
+SUCCESS_TASKS = ('push', 'reach')  # scored by success rate; the others by normalised return
 
 
 def make_task(name: str, seed: int | None = None):
