@@ -113,6 +113,17 @@ def test_a_tiny_csil_run_is_evaluated_paired_and_by_distance(tiny_results, tmp_p
     assert paired_evaluation.main(args) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == report
 
+    several = tmp_path / 'several'
+    assert paired_evaluation.main(['--run', str(run), str(run), '--episodes', '8', '--out',
+                                   str(several), '--json']) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary['runs'] == [report, report]
+    assert summary['median_difference'] == report['difference']
+    assert (several / 'summary.png').stat().st_size > 10_000
+    assert len([p for p in several.iterdir() if p.is_dir()]) == 2
+    with pytest.raises(SystemExit):  # several runs, one default folder each: refused
+        paired_evaluation.main(['--run', str(run), str(run)])
+
 
 def test_runs_without_pi_bc_are_refused(tiny_results, tmp_path, capsys):
     sqil = tiny_results / 'push' / 'd10' / 'sqil' / 's0'

@@ -12,6 +12,9 @@ exact sign-test p-value:
 
     csil-ros bench paired-eval --run runs/push_d10/push/d10/csil/s0 --episodes 200 --json
 
+Several --run folders (with --out) are evaluated in turn, each into its own subfolder, and
+summary.png shows every run's difference with its interval, one row each.
+
 Where the task has episode parameters (push: the goal's offset from the puck at the reset),
 the episodes are also split into quartiles of the parameters' distance to the nearest
 demonstration's, so a change of score can be read as near to or far from what was
@@ -170,47 +173,91 @@ def plot(path: Path, report: dict) -> None:
     plt.close(fig)
 
 
+def plot_runs(path: Path, reports: list, labels: list) -> None:
+    """One row per run: the paired difference and its bootstrap 95 % interval."""
+    fig, ax = plt.subplots(figsize=(7.0, 0.9 + 0.42 * len(reports)), dpi=110)
+    y = np.arange(len(reports))[::-1]
+    differences = [r['difference'] for r in reports]
+    intervals = np.array([r['difference_95'] for r in reports]).T
+    ax.errorbar(differences, y, xerr=[differences - intervals[0], intervals[1] - differences],
+                fmt='o', capsize=3)
+    ax.axvline(0.0, color='grey', linewidth=0.8)
+    ax.set_yticks(y, labels)
+    unit = 'success rate' if reports[0]['success_task'] else 'normalised return'
+    label_axes(ax, f'finetuned - pi_BC, {unit} ({reports[0]["episodes"]} paired episodes)', '',
+               f'median difference {np.median(differences):+.3f} over {len(reports)} runs')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_label(run_dir: Path) -> str:
+    """Name a run folder by its last five parts (results folder/task/dN/method/sK)."""
+    return '/'.join(run_dir.resolve().parts[-5:])
+
+
+def print_report(report: dict) -> None:
+    """Print one run's scores, difference, sign test and distance split."""
+    low, high = report['difference_95']
+    print(f'{report["run"]}: {report["task"]} seed {report["seed"]}, {report["updates"]} '
+          f'updates, {report["episodes"]} episodes: pi_BC {report["score"]["pi_BC"]:.3f}, '
+          f'finetuned {report["score"]["finetuned"]:.3f}, difference '
+          f'{report["difference"]:+.3f} (95 % bootstrap {low:+.3f} to {high:+.3f})')
+    if report['success_task']:
+        print(f'  fixed {report["fixed"]}, broken {report["broken"]} episodes: sign test '
+              f'p = {report["sign_test_p"]:.3g}')
+    for row in report['by_demo_distance'] or []:
+        print(f'  nearest demonstration {row["distance_low"]:.3f}-{row["distance_high"]:.3f}: '
+              f'{row["episodes"]} episodes, pi_BC {row["pi_BC"]:.2f}, '
+              f'finetuned {row["finetuned"]:.2f}')
+
+
 def main(argv=None) -> int:
-    """Evaluate one run folder's pi_BC and actor on the same episodes; print, write files."""
+    """Evaluate each run folder's pi_BC and actor on the same episodes; print, write files."""
     parser = argparse.ArgumentParser(prog='csil-ros bench paired-eval',
                                      description=__doc__.strip().splitlines()[0],
                                      epilog=__doc__.split('\n\n', 1)[1],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--run', required=True,
-                        help='a reference-loop run folder (config.yaml, checkpoint.pt)')
+    parser.add_argument('--run', required=True, nargs='+',
+                        help='reference-loop run folders (config.yaml, checkpoint.pt)')
     parser.add_argument('--episodes', type=int, default=200,
                         help="episodes per policy (at most 1000: the run's evaluation seeds)")
     parser.add_argument('--out', default='',
-                        help='output folder (default: <run>/paired_evaluation)')
+                        help='output folder (default with one run: <run>/paired_evaluation; '
+                             'several runs need it: a subfolder each, summary.{json,png})')
     parser.add_argument('--json', action='store_true')
     args = parser.parse_args(argv)
     if not 4 <= args.episodes <= 1000:
         parser.error('--episodes must be in [4, 1000]')
-    run_dir = Path(args.run)
-    out_dir = Path(args.out) if args.out else run_dir / 'paired_evaluation'
-    try:
-        report = measure(run_dir, args.episodes)
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except (OSError, ValueError) as error:
-        print(f'csil-ros bench paired-eval: {error}', file=sys.stderr)
-        return 2
-    (out_dir / 'paired_evaluation.json').write_text(json.dumps(report, indent=1))
-    plot(out_dir / 'paired_evaluation.png', report)
-    low, high = report['difference_95']
-    print(f'{report["task"]} seed {report["seed"]}, {report["updates"]} updates, '
-          f'{report["episodes"]} episodes: pi_BC {report["score"]["pi_BC"]:.3f}, finetuned '
-          f'{report["score"]["finetuned"]:.3f}, difference {report["difference"]:+.3f} '
-          f'(95 % bootstrap {low:+.3f} to {high:+.3f})')
-    if report['success_task']:
-        print(f'fixed {report["fixed"]}, broken {report["broken"]} episodes: sign test '
-              f'p = {report["sign_test_p"]:.3g}')
-    for row in report['by_demo_distance'] or []:
-        print(f'nearest demonstration {row["distance_low"]:.3f}-{row["distance_high"]:.3f}: '
-              f'{row["episodes"]} episodes, pi_BC {row["pi_BC"]:.2f}, '
-              f'finetuned {row["finetuned"]:.2f}')
-    print(out_dir / 'paired_evaluation.png')
+    if len(args.run) > 1 and not args.out:
+        parser.error('several --run folders need --out')
+    runs = [Path(run) for run in args.run]
+    reports, labels = [], [run_label(run) for run in runs]
+    for index, run_dir in enumerate(runs):
+        out_dir = (Path(args.out) if len(runs) == 1 else
+                   Path(args.out) / f'{index:02d}_{labels[index].replace("/", "_")}') \
+            if args.out else run_dir / 'paired_evaluation'
+        try:
+            report = measure(run_dir, args.episodes)
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except (OSError, ValueError) as error:
+            print(f'csil-ros bench paired-eval: {error}', file=sys.stderr)
+            return 2
+        (out_dir / 'paired_evaluation.json').write_text(json.dumps(report, indent=1))
+        plot(out_dir / 'paired_evaluation.png', report)
+        print_report(report)
+        print(f'  {out_dir / "paired_evaluation.png"}')
+        reports.append({k: v for k, v in report.items() if k != 'per_episode'})
+    result = reports[0]
+    if len(runs) > 1:
+        result = {'runs': reports,
+                  'median_difference': float(np.median([r['difference'] for r in reports]))}
+        (Path(args.out) / 'summary.json').write_text(json.dumps(result, indent=1))
+        plot_runs(Path(args.out) / 'summary.png', reports, labels)
+        print(f'median difference {result["median_difference"]:+.3f} over {len(runs)} runs: '
+              f'{Path(args.out) / "summary.png"}')
     if args.json:
-        print(json.dumps({k: v for k, v in report.items() if k != 'per_episode'}))
+        print(json.dumps(result))
     return 0
 
 
