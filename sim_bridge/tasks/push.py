@@ -135,6 +135,7 @@ class PushTask(gymnasium.Env):
 
     metadata = {'render_modes': []}
     has_success = True  # info['success']; evaluations report a success rate
+    success_radius = GOAL_RADIUS  # m, puck centre to goal centre
 
     def __init__(self):
         """Load the MJCF and precompute the addresses that step() reads."""
@@ -180,7 +181,7 @@ class PushTask(gymnasium.Env):
         self.model.site_pos[self._goal_site, :2] = goal  # only drawn, never collides
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
-        return self._observation(), {'success': self._distance() < GOAL_RADIUS}
+        return self._observation(), {'success': self._distance() < self.success_radius}
 
     def step(self, action):
         """Apply a [-1, 1] joint-velocity action for one 20 Hz control step."""
@@ -192,8 +193,8 @@ class PushTask(gymnasium.Env):
         self._steps += 1
         obs = self._observation()
         distance = self._distance()
-        success = bool(distance < GOAL_RADIUS)
-        reward = -distance - 0.5 * np.linalg.norm(obs[OBS_PUCK_FROM_TIP]) + float(success)
+        success = bool(distance < self.success_radius)
+        reward = self._shaped_reward(obs, distance, success)
         truncated = self._steps >= MAX_EPISODE_STEPS
         info = {'success': success, 'distance_to_goal': distance, 'physical_action': physical}
         return obs, reward, False, truncated, info
@@ -216,6 +217,9 @@ class PushTask(gymnasium.Env):
                             data.xquat[self._puck_body].copy()),
             'goal_position': np.array([self.goal[0], self.goal[1], 0.0]),
         }
+
+    def _shaped_reward(self, obs, distance, success):
+        return -distance - 0.5 * np.linalg.norm(obs[OBS_PUCK_FROM_TIP]) + float(success)
 
     def _distance(self):
         return float(np.linalg.norm(self.data.qpos[self._puck_qpos] - self.goal))

@@ -19,7 +19,6 @@ annulus sector TARGET_RADIUS_RANGE x TARGET_HEADING_RANGE around the base, redra
 is at least MIN_START_DISTANCE from the fingertip.
 """
 
-from csil_ros.core.spaces import ActionBounds
 import gymnasium
 import mujoco
 import numpy as np
@@ -46,38 +45,20 @@ def episode_outcome(observations) -> str:
     return 'success' if np.linalg.norm(last[OBS_TARGET_FROM_TIP]) < TARGET_RADIUS else 'missed'
 
 
-class ReachTask(gymnasium.Env):
+class ReachTask(push.PushTask):
     """Planar arm reaching a target point and holding it (module docstring)."""
 
-    metadata = {'render_modes': []}
-    has_success = True
+    success_radius = TARGET_RADIUS  # m, fingertip to target
 
     def __init__(self):
-        """Load push's MJCF (the puck parked) and precompute the addresses step() reads."""
-        self.model = mujoco.MjModel.from_xml_path(push.ASSET_PATH)
-        self.data = mujoco.MjData(self.model)
-        self._substeps = int(round(1.0 / push.CONTROL_RATE_HZ / self.model.opt.timestep))
-        self.action_bounds = ActionBounds(
-            low=[-push.MAX_JOINT_SPEED] * 3, high=[push.MAX_JOINT_SPEED] * 3)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        """Build push's arm and table; only the observation differs."""
+        super().__init__()
         self.observation_space = gymnasium.spaces.Box(
             -np.inf, np.inf, (OBS_DIM,), dtype=np.float32)
-        self.joint_names = list(push.JOINT_NAMES)
-        self.max_episode_steps = push.MAX_EPISODE_STEPS
-        self.control_rate_hz = push.CONTROL_RATE_HZ
-        joint = self.model.joint
-        self._arm_qpos = np.array([joint(n).qposadr[0] for n in push.JOINT_NAMES])
-        self._arm_qvel = np.array([joint(n).dofadr[0] for n in push.JOINT_NAMES])
-        self._puck_qpos = np.array([joint(n).qposadr[0] for n in ('puck_x', 'puck_y')])
-        self._ee_site = self.model.site('ee').id
-        self._goal_site = self.model.site('goal').id
-        self._puck_body = self.model.body('puck').id
-        self.goal = np.zeros(2)
-        self._steps = 0
 
     def reset(self, *, seed=None, options=None):
-        """Draw joint angles and a target from the reset distribution."""
-        super().reset(seed=seed)
+        """Draw joint angles and a target from the reset distribution; park the puck."""
+        gymnasium.Env.reset(self, seed=seed)
         rng = self.np_random
         arm = rng.uniform(JOINT_RESET_RANGES[:, 0], JOINT_RESET_RANGES[:, 1])
         tip = push.forward_kinematics(arm)
@@ -96,31 +77,8 @@ class ReachTask(gymnasium.Env):
         self._steps = 0
         return self._observation(), {'success': self._distance() < TARGET_RADIUS}
 
-    def step(self, action):
-        """Apply a [-1, 1] joint-velocity action for one 20 Hz control step."""
-        physical = self.action_bounds.from_unit(action)
-        self.data.ctrl[:] = physical
-        mujoco.mj_step(self.model, self.data, nstep=self._substeps)
-        mujoco.mj_kinematics(self.model, self.data)
-        self._steps += 1
-        obs = self._observation()
-        distance = self._distance()
-        success = bool(distance < TARGET_RADIUS)
-        truncated = self._steps >= self.max_episode_steps
-        info = {'success': success, 'distance_to_goal': distance, 'physical_action': physical}
-        return obs, -distance + float(success), False, truncated, info
-
-    def robot_state(self):
-        """Return the state to publish over ROS (push's keys; the puck is the parked one)."""
-        data = self.data
-        return {
-            'joint_position': data.qpos[self._arm_qpos].copy(),
-            'joint_velocity': data.qvel[self._arm_qvel].copy(),
-            'joint_effort': data.actuator_force.copy(),
-            'object_pose': (data.xpos[self._puck_body].copy(),
-                            data.xquat[self._puck_body].copy()),
-            'goal_position': np.array([self.goal[0], self.goal[1], 0.0]),
-        }
+    def _shaped_reward(self, obs, distance, success):
+        return -distance + float(success)
 
     def _distance(self):
         return float(np.linalg.norm(self.data.site_xpos[self._ee_site, :2] - self.goal))
