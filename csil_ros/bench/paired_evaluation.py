@@ -180,7 +180,7 @@ def plot_runs(path: Path, reports: list, labels: list) -> None:
     differences = [r['difference'] for r in reports]
     intervals = np.array([r['difference_95'] for r in reports]).T
     ax.errorbar(differences, y, xerr=[differences - intervals[0], intervals[1] - differences],
-                fmt='o', capsize=3)
+                fmt='o', capsize=3, label='difference, 95 % bootstrap interval')
     ax.axvline(0.0, color='grey', linewidth=0.8)
     ax.set_yticks(y, labels)
     unit = 'success rate' if reports[0]['success_task'] else 'normalised return'
@@ -193,7 +193,7 @@ def plot_runs(path: Path, reports: list, labels: list) -> None:
 
 def run_label(run_dir: Path) -> str:
     """Name a run folder by its last five parts (results folder/task/dN/method/sK)."""
-    return '/'.join(run_dir.resolve().parts[-5:])
+    return '/'.join(run_dir.absolute().parts[-5:])  # not resolved: a linked folder's own name
 
 
 def print_report(report: dict) -> None:
