@@ -61,6 +61,10 @@ def test_distances_are_between_episode_parameters_of_resets():
 class _Elementwise(torch.nn.Module):
     """A policy whose mode has no matrix product, so a batch rounds as single calls do."""
 
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
     def forward(self, obs):
         mode = torch.tanh(0.7 * obs[..., :self.dim] + 0.2)
         return type('Mode', (), {'mode': lambda _: mode})()
@@ -69,8 +73,7 @@ class _Elementwise(torch.nn.Module):
 @pytest.mark.parametrize('task, dim', [('push', 3), ('hopper', 3)])
 def test_batched_rollouts_end_as_one_at_a_time_rollouts(task, dim):
     """Hopper falls at different steps per seed: the finished envs must stop stepping."""
-    policy = _Elementwise()
-    policy.dim = dim
+    policy = _Elementwise(dim)
     seeds = [11, 12, 13]
     batched = paired_evaluation.batched_rollouts(task, policy, seeds)
     env = make_task(task)

@@ -174,6 +174,10 @@ class PushTask(gymnasium.Env):
             goal = puck + distance * np.array([np.cos(heading), np.sin(heading)])
             if np.linalg.norm(goal) <= GOAL_MAX_RADIUS:
                 break
+        return self._start_episode(arm, puck, goal)
+
+    def _start_episode(self, arm, puck, goal):
+        """Put the arm, puck and goal where reset drew them; return reset's (obs, info)."""
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._arm_qpos] = arm
         self.data.qpos[self._puck_qpos] = puck

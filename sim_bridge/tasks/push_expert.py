@@ -41,6 +41,26 @@ MARKOV_HOLD_DISTANCE = 0.02  # markov style: hold while the puck is this close t
 EXPERT_STYLES = {'teleoperator': {}, 'markov': {'noise_smoothing': 0.0, 'memory': False}}
 
 
+def joint_velocity(q, fingertip_velocity, posture):
+    """
+    Return joint velocities (rad/s) that move the fingertip at ``fingertip_velocity`` (m/s).
+
+    The arm's third joint is redundant in the plane: its null space pulls the elbow and wrist
+    towards ``posture`` (rad) at NULL_GAIN. Scaled down together when a joint would exceed
+    push.MAX_JOINT_SPEED.
+    """
+    jac = push.fingertip_jacobian(q)
+    # Damped least squares: stays bounded near the arm's stretched-out singularity.
+    jjt = jac @ jac.T + 1e-4 * np.eye(2)
+    pinv = jac.T @ np.linalg.inv(jjt)
+    null = np.eye(3) - pinv @ jac
+    pull = np.zeros(3)
+    pull[1:] = NULL_GAIN * (posture - q[1:])
+    qdot = pinv @ fingertip_velocity + null @ pull
+    peak = np.max(np.abs(qdot)) / push.MAX_JOINT_SPEED
+    return qdot / max(1.0, peak)
+
+
 def _rotate(vector, angle):
     c, s = np.cos(angle), np.sin(angle)
     return np.array([c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]])
@@ -92,7 +112,7 @@ class PushExpert:
         q = obs[push.OBS_JOINT_POS]
         velocity = self._fingertip_velocity(
             obs[push.OBS_FINGERTIP], obs[push.OBS_PUCK], obs[push.OBS_GOAL])
-        unit = self._bounds.to_unit(self._joint_velocity(q, velocity))
+        unit = self._bounds.to_unit(joint_velocity(q, velocity, NULL_POSTURE))
         if self._pause_left > 0:
             self._pause_left -= 1
             unit = np.zeros(3)
@@ -171,15 +191,3 @@ class PushExpert:
         velocity = 5.0 * (target - tip)
         speed = np.linalg.norm(velocity)
         return velocity * min(1.0, 0.35 / max(speed, 1e-9))
-
-    def _joint_velocity(self, q, velocity):
-        jac = push.fingertip_jacobian(q)
-        # Damped least squares: stays bounded near the arm's stretched-out singularity.
-        jjt = jac @ jac.T + 1e-4 * np.eye(2)
-        pinv = jac.T @ np.linalg.inv(jjt)
-        null = np.eye(3) - pinv @ jac
-        posture = np.zeros(3)
-        posture[1:] = NULL_GAIN * (NULL_POSTURE - q[1:])
-        qdot = pinv @ velocity + null @ posture
-        peak = np.max(np.abs(qdot)) / push.MAX_JOINT_SPEED
-        return qdot / max(1.0, peak)

@@ -20,7 +20,6 @@ is at least MIN_START_DISTANCE from the fingertip.
 """
 
 import gymnasium
-import mujoco
 import numpy as np
 from sim_bridge.tasks import push
 
@@ -68,14 +67,7 @@ class ReachTask(push.PushTask):
             goal = radius * np.array([np.cos(heading), np.sin(heading)])
             if np.linalg.norm(goal - tip) >= MIN_START_DISTANCE:
                 break
-        mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self._arm_qpos] = arm
-        self.data.qpos[self._puck_qpos] = PARKED_PUCK
-        self.goal = goal
-        self.model.site_pos[self._goal_site, :2] = goal
-        mujoco.mj_forward(self.model, self.data)
-        self._steps = 0
-        return self._observation(), {'success': self._distance() < TARGET_RADIUS}
+        return self._start_episode(arm, PARKED_PUCK, goal)
 
     def _shaped_reward(self, obs, distance, success):
         return -distance + float(success)

@@ -1,19 +1,19 @@
 """
 Scripted teleoperator for the 'reach' task: operational-space control to the target, then hold.
 
-The fingertip velocity points at the target, capped at a per-episode speed; push_expert's
-damped pseudo-inverse turns it into joint velocities, with a null-space pull to one of two
+The fingertip velocity points at the target, capped at a per-episode speed;
+push_expert.joint_velocity turns it into joint velocities, with a null-space pull to one of two
 wrist postures drawn per episode (two ways to hold the same fingertip position). Human-like
 traits: low-pass action noise that fades near the target (a careful final approach), and
 short pauses on the way.
 """
 
 import numpy as np
-from sim_bridge.tasks import push, reach
+from sim_bridge.tasks import reach
+from sim_bridge.tasks.push_expert import joint_velocity
 
 SPEED_RANGE = (0.15, 0.30)  # m/s, the per-episode approach speed
 POSTURES = (np.array([1.4, 1.0]), np.array([1.0, 0.3]))  # elbow, wrist, rad
-NULL_GAIN = 1.0  # 1/s
 POSITION_GAIN = 4.0  # 1/s, fingertip velocity per metre of error
 NOISE_FADE_DISTANCE = 0.05  # m: the noise scales with min(1, distance / this)
 
@@ -45,7 +45,7 @@ class ReachExpert:
         velocity = POSITION_GAIN * error
         speed = np.linalg.norm(velocity)
         velocity = velocity * min(1.0, self._speed / max(speed, 1e-9))
-        unit = self._bounds.to_unit(self._joint_velocity(q, velocity))
+        unit = self._bounds.to_unit(joint_velocity(q, velocity, self._posture))
         if self._pause_left > 0:
             self._pause_left -= 1
             unit = np.zeros(3)
@@ -56,11 +56,3 @@ class ReachExpert:
             0.0, self.noise_std, 3)
         fade = min(1.0, distance / NOISE_FADE_DISTANCE)
         return np.clip(unit + fade * self._noise, -1.0, 1.0).astype(np.float32)
-
-    def _joint_velocity(self, q, velocity):
-        jac = push.fingertip_jacobian(q)
-        pinv = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(2))
-        posture = np.zeros(3)
-        posture[1:] = NULL_GAIN * (self._posture - q[1:])
-        qdot = pinv @ velocity + (np.eye(3) - pinv @ jac) @ posture
-        return qdot / max(1.0, np.max(np.abs(qdot)) / push.MAX_JOINT_SPEED)
