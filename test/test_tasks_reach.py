@@ -80,3 +80,40 @@ def test_a_random_policy_rarely_succeeds():
             _, _, _, _, info = env.step(rng.uniform(-1, 1, 3))
         successes += info['success']
     assert successes <= 2
+
+
+def test_reach_narrow_draws_targets_in_its_patch_and_scores_at_two_centimetres():
+    env = make_task('reach_narrow', seed=0)
+    radii, headings = [], []
+    for seed in range(50):
+        obs, _ = env.reset(seed=seed)
+        target, tip = obs[reach.OBS_TARGET], obs[reach.OBS_FINGERTIP]
+        radii.append(np.linalg.norm(target))
+        headings.append(np.arctan2(target[1], target[0]))
+        assert np.linalg.norm(target - tip) >= reach.NARROW_MIN_START_DISTANCE - 1e-6
+    low, high = reach.NARROW_RADIUS_RANGE
+    assert low - 1e-6 <= min(radii) and max(radii) <= high + 1e-6
+    assert max(np.abs(headings)) <= reach.NARROW_HEADING_RANGE[1] + 1e-6
+    # 3 cm from the target is a success of 'reach' (4 cm) and a miss of 'reach_narrow' (2 cm).
+    offset = np.zeros((1, reach.OBS_DIM))
+    offset[0, reach.OBS_TARGET_FROM_TIP] = (0.03, 0.0)
+    episode = {'observations': offset, 'terminal': False}
+    assert episode_outcome('reach', episode) == 'success'
+    assert episode_outcome('reach_narrow', episode) == 'missed'
+
+
+def test_reach_narrow_expert_succeeds_and_a_random_policy_does_not():
+    env = make_task('reach_narrow')
+    expert_successes = 0
+    for seed in range(20):
+        _, info = _expert_episode(env, seed)
+        expert_successes += info['success']
+    assert expert_successes >= 19
+    rng = np.random.default_rng(0)
+    random_successes = 0
+    for seed in range(20):
+        env.reset(seed=seed)
+        for _ in range(env.max_episode_steps):
+            _, _, _, _, info = env.step(rng.uniform(-1, 1, 3))
+        random_successes += info['success']
+    assert random_successes <= 1

@@ -13,13 +13,14 @@ from sim_bridge.tasks import push, reach
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.push import PushTask
 from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
-from sim_bridge.tasks.reach import ReachTask
+from sim_bridge.tasks.reach import ReachNarrowTask, ReachTask
 from sim_bridge.tasks.reach_expert import ReachExpert
 
 DEFAULT_TASK = 'push'
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
-TASK_NAMES = ('push', 'reach') + tuple(GYM_IDS)
-SUCCESS_TASKS = ('push', 'reach')  # scored by success rate; the others by normalised return
+TASK_NAMES = ('push', 'reach', 'reach_narrow') + tuple(GYM_IDS)
+# Scored by success rate; the others by normalised return.
+SUCCESS_TASKS = ('push', 'reach', 'reach_narrow')
 
 
 def make_task(name: str, seed: int | None = None):
@@ -32,6 +33,8 @@ def make_task(name: str, seed: int | None = None):
         env = PushTask()
     elif name == 'reach':
         env = ReachTask()
+    elif name == 'reach_narrow':
+        env = ReachNarrowTask()
     elif name in GYM_IDS:
         env = LocomotionTask(name)
     else:
@@ -67,7 +70,7 @@ def make_expert(name: str, env, style: str = 'teleoperator'):
     check_expert_style(name, style)
     if name == 'push':
         return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
-    if name == 'reach':
+    if name in ('reach', 'reach_narrow'):
         return ReachExpert(env.unwrapped)
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
@@ -85,14 +88,16 @@ def episode_outcome(name: str, episode: dict) -> str:
     Return how an episode of task ``name`` ended: its failure mode, or 'success'.
 
     ``episode`` has 'observations' (the reset one first) and 'terminal'
-    (reference/rollouts.run_episode). Push and reach: their module's ``episode_outcome``; the
-    locomotion tasks end early only when the robot falls (or leaves its healthy range): 'fell',
-    else 'time limit'.
+    (reference/rollouts.run_episode). Push and the reach tasks: their module's
+    ``episode_outcome``; the locomotion tasks end early only when the robot falls (or leaves
+    its healthy range): 'fell', else 'time limit'.
     """
     if name == 'push':
         return push.episode_outcome(episode['observations'])
     if name == 'reach':
         return reach.episode_outcome(episode['observations'])
+    if name == 'reach_narrow':
+        return reach.episode_outcome(episode['observations'], reach.NARROW_TARGET_RADIUS)
     if name in GYM_IDS:
         return 'fell' if episode['terminal'] else 'time limit'
     raise ValueError(f'unknown task {name!r}; known tasks: {", ".join(TASK_NAMES)}')
@@ -102,14 +107,14 @@ def episode_parameters(name: str, observation):
     """
     Return what sets an episode of task ``name`` apart, read from its reset observation.
 
-    Push: the goal's offset from the puck (m); reach: the target (m). The locomotion tasks
-    start from one pose plus small noise and return None. ``bench paired-eval`` splits episodes
-    by how far these are from the nearest demonstration's.
+    Push: the goal's offset from the puck (m); the reach tasks: the target (m). The locomotion
+    tasks start from one pose plus small noise and return None. ``bench paired-eval`` splits
+    episodes by how far these are from the nearest demonstration's.
     """
     observation = np.asarray(observation, dtype=np.float64)
     if name == 'push':
         return observation[push.OBS_GOAL_FROM_PUCK]
-    if name == 'reach':
+    if name in ('reach', 'reach_narrow'):
         return observation[reach.OBS_TARGET]
     if name in GYM_IDS:
         return None

@@ -17,6 +17,10 @@ Success: the fingertip within TARGET_RADIUS of the target at the last step.
 Reset distribution: joint angles uniform in JOINT_RESET_RANGES; target uniform over the
 annulus sector TARGET_RADIUS_RANGE x TARGET_HEADING_RANGE around the base, redrawn until it
 is at least MIN_START_DISTANCE from the fingertip.
+
+Task 'reach_narrow' (``ReachNarrowTask``) is the same arm with the targets in a small patch
+(NARROW_RADIUS_RANGE x NARROW_HEADING_RANGE) and a 2 cm tolerance: ten demonstrations cover
+its targets, so BC fails there from its own drift, not from interpolating between them.
 """
 
 import gymnasium
@@ -29,6 +33,13 @@ TARGET_RADIUS_RANGE = (0.22, 0.52)  # m from the base
 TARGET_HEADING_RANGE = (-np.pi / 2, np.pi / 2)  # from +x
 MIN_START_DISTANCE = 0.15  # m between the start fingertip and the target
 PARKED_PUCK = np.array([-0.65, 0.0])  # out of reach of the 0.57 m arm
+# reach_narrow: a 7 cm x 40 deg patch of targets and a 2 cm tolerance. With 10 demonstrations
+# BC ended within 2 cm in 0.44 of 100 episodes (within 4 cm: 0.68), the scripted teleoperator
+# in 100 of 100 (README, "A task CSIL lifts").
+NARROW_RADIUS_RANGE = (0.33, 0.40)  # m from the base
+NARROW_HEADING_RANGE = (-np.deg2rad(20.0), np.deg2rad(20.0))
+NARROW_TARGET_RADIUS = 0.02  # m
+NARROW_MIN_START_DISTANCE = 0.10  # m: the patch lies where the reset fingertip often is
 
 OBS_DIM = 12
 OBS_JOINT_POS = slice(0, 3)
@@ -38,16 +49,19 @@ OBS_TARGET = slice(8, 10)
 OBS_TARGET_FROM_TIP = slice(10, 12)
 
 
-def episode_outcome(observations) -> str:
-    """Return 'success' if the fingertip ends within TARGET_RADIUS of the target, else 'missed'."""
+def episode_outcome(observations, radius: float = TARGET_RADIUS) -> str:
+    """Return 'success' if the fingertip ends within ``radius`` of the target, else 'missed'."""
     last = np.asarray(observations)[-1]
-    return 'success' if np.linalg.norm(last[OBS_TARGET_FROM_TIP]) < TARGET_RADIUS else 'missed'
+    return 'success' if np.linalg.norm(last[OBS_TARGET_FROM_TIP]) < radius else 'missed'
 
 
 class ReachTask(push.PushTask):
     """Planar arm reaching a target point and holding it (module docstring)."""
 
     success_radius = TARGET_RADIUS  # m, fingertip to target
+    target_radius_range = TARGET_RADIUS_RANGE  # m from the base
+    target_heading_range = TARGET_HEADING_RANGE  # rad from +x
+    min_start_distance = MIN_START_DISTANCE  # m, start fingertip to target
 
     def __init__(self):
         """Build push's arm and table; only the observation differs."""
@@ -62,10 +76,10 @@ class ReachTask(push.PushTask):
         arm = rng.uniform(JOINT_RESET_RANGES[:, 0], JOINT_RESET_RANGES[:, 1])
         tip = push.forward_kinematics(arm)
         while True:
-            radius = rng.uniform(*TARGET_RADIUS_RANGE)
-            heading = rng.uniform(*TARGET_HEADING_RANGE)
+            radius = rng.uniform(*self.target_radius_range)
+            heading = rng.uniform(*self.target_heading_range)
             goal = radius * np.array([np.cos(heading), np.sin(heading)])
-            if np.linalg.norm(goal - tip) >= MIN_START_DISTANCE:
+            if np.linalg.norm(goal - tip) >= self.min_start_distance:
                 break
         return self._start_episode(arm, PARKED_PUCK, goal)
 
@@ -81,3 +95,12 @@ class ReachTask(push.PushTask):
         return np.concatenate([
             data.qpos[self._arm_qpos], data.qvel[self._arm_qvel], fingertip, self.goal,
             self.goal - fingertip]).astype(np.float32)
+
+
+class ReachNarrowTask(ReachTask):
+    """Reach with the targets in a small patch and a 2 cm tolerance (module docstring)."""
+
+    success_radius = NARROW_TARGET_RADIUS
+    target_radius_range = NARROW_RADIUS_RANGE
+    target_heading_range = NARROW_HEADING_RANGE
+    min_start_distance = NARROW_MIN_START_DISTANCE
