@@ -14,6 +14,7 @@ from import_fixtures import PUSH_CONTRACT, REPO
 import numpy as np
 import pytest
 from sim_bridge.tasks import EXPERT_DIR, make_task
+from sim_bridge.tasks.locomotion import GYM_IDS
 
 BUNDLED = REPO / 'sim_bridge' / 'bags' / 'push_demos_mcap'
 
@@ -41,7 +42,7 @@ def test_bundled_push_demonstrations_import_causally_aligned(tmp_path, capsys):
 
 
 LOCOMOTION_BAGS = sorted(p for p in (REPO / 'sim_bridge' / 'bags').glob('*_demos_mcap')
-                         if p.name != BUNDLED.name)
+                         if p.name.removesuffix('_demos_mcap') in GYM_IDS)
 
 
 @pytest.mark.parametrize('bundled', LOCOMOTION_BAGS, ids=[p.name for p in LOCOMOTION_BAGS])

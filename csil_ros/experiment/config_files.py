@@ -40,6 +40,19 @@ EXPERIMENTS = {
                    'eval_every_steps': 2000, 'eval_episodes': 20, 'max_env_steps': 8000,
                    **LOCKSTEP_POLICY},
     }),
+    'reach_narrow': ('CSIL finetuning on reach_narrow from 10 bundled demonstrations.', {
+        'sim_bridge': {'task': 'reach_narrow', 'mode': 'lockstep'},
+        'replay': {'bags': ['sim_bridge/bags/reach_narrow_demos_mcap'],
+                   'contract': 'reach_narrow', 'demo_episodes': 10},
+        # Push's learner settings. 12k steps: seed 0 of the reference loop lifted BC from 0.40
+        # to 0.94 at 4k and dipped to 0.38 at 8k before 0.84 at 12k (README, "A task CSIL
+        # lifts"); 50 evaluation episodes, as success near 0.5 varies by +-0.14 over 50.
+        'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
+                    'min_online_transitions': 2000},
+        'policy': {'contract': 'reach_narrow', 'trigger': 'observation',
+                   'pace_to_learner': True, 'eval_every_steps': 2000, 'eval_episodes': 50,
+                   'max_env_steps': 12000, **LOCKSTEP_POLICY},
+    }),
 }
 
 
