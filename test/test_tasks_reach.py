@@ -70,16 +70,20 @@ def test_expert_draws_both_postures_and_pauses():
     assert np.linalg.norm(observations[-1][reach.OBS_JOINT_VEL]) < 0.5  # it holds still
 
 
-def test_a_random_policy_rarely_succeeds():
-    env = make_task('reach', seed=0)
+def _random_policy_successes(task, episodes=20):
+    env = make_task(task, seed=0)
     rng = np.random.default_rng(0)
     successes = 0
-    for seed in range(20):
+    for seed in range(episodes):
         env.reset(seed=seed)
         for _ in range(env.max_episode_steps):
             _, _, _, _, info = env.step(rng.uniform(-1, 1, 3))
         successes += info['success']
-    assert successes <= 2
+    return successes
+
+
+def test_a_random_policy_rarely_succeeds():
+    assert _random_policy_successes('reach') <= 2
 
 
 def test_reach_narrow_draws_targets_in_its_patch_and_scores_at_two_centimetres():
@@ -109,11 +113,4 @@ def test_reach_narrow_expert_succeeds_and_a_random_policy_does_not():
         _, info = _expert_episode(env, seed)
         expert_successes += info['success']
     assert expert_successes >= 19
-    rng = np.random.default_rng(0)
-    random_successes = 0
-    for seed in range(20):
-        env.reset(seed=seed)
-        for _ in range(env.max_episode_steps):
-            _, _, _, _, info = env.step(rng.uniform(-1, 1, 3))
-        random_successes += info['success']
-    assert random_successes <= 1
+    assert _random_policy_successes('reach_narrow') <= 1
