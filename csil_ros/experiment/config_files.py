@@ -44,9 +44,9 @@ EXPERIMENTS = {
         'sim_bridge': {'task': 'reach_narrow', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/reach_narrow_demos_mcap'],
                    'contract': 'reach_narrow', 'demo_episodes': 10},
-        # Push's learner settings. 12k steps: seed 0 of the reference loop lifted BC from 0.40
-        # to 0.94 at 4k and dipped to 0.38 at 8k before 0.84 at 12k (README, "A task CSIL
-        # lifts"); 50 evaluation episodes, as success near 0.5 varies by +-0.14 over 50.
+        # Push's learner settings; 12k steps, 1.5 times push's budget, where the reference
+        # loop's runs still moved by 0.1-0.4 between points (README, "`reach_narrow`"); 50
+        # evaluation episodes, as success near 0.5 varies by +-0.14 over 50.
         'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
                     'min_online_transitions': 2000},
         'policy': {'contract': 'reach_narrow', 'trigger': 'observation',

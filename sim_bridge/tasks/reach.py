@@ -33,9 +33,10 @@ TARGET_RADIUS_RANGE = (0.22, 0.52)  # m from the base
 TARGET_HEADING_RANGE = (-np.pi / 2, np.pi / 2)  # from +x
 MIN_START_DISTANCE = 0.15  # m between the start fingertip and the target
 PARKED_PUCK = np.array([-0.65, 0.0])  # out of reach of the 0.57 m arm
-# reach_narrow: a 7 cm x 40 deg patch of targets and a 2 cm tolerance. With 10 demonstrations
-# BC ended within 2 cm in 0.44 of 100 episodes (within 4 cm: 0.68), the scripted teleoperator
-# in 100 of 100 (README, "A task CSIL lifts").
+# reach_narrow: a 7 cm x 40 deg patch of targets and a 2 cm tolerance. BC from 10
+# demonstrations ended within 2 cm in 0.23-0.96 of 200 episodes (by demonstration set and
+# seed), the scripted teleoperator in 100 of 100 (README, "`reach_narrow`, push's arm
+# reaching targets its demonstrations cover").
 NARROW_RADIUS_RANGE = (0.33, 0.40)  # m from the base
 NARROW_HEADING_RANGE = (-np.deg2rad(20.0), np.deg2rad(20.0))
 NARROW_TARGET_RADIUS = 0.02  # m
