@@ -21,6 +21,7 @@ EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expe
 TASK_NAMES = ('push', 'reach', 'reach_narrow') + tuple(GYM_IDS)
 # Scored by success rate; the others by normalised return.
 SUCCESS_TASKS = ('push', 'reach', 'reach_narrow')
+REACH_TASKS = {'reach': ReachTask, 'reach_narrow': ReachNarrowTask}  # one arm, one expert
 
 
 def make_task(name: str, seed: int | None = None):
@@ -31,10 +32,8 @@ def make_task(name: str, seed: int | None = None):
     """
     if name == 'push':
         env = PushTask()
-    elif name == 'reach':
-        env = ReachTask()
-    elif name == 'reach_narrow':
-        env = ReachNarrowTask()
+    elif name in REACH_TASKS:
+        env = REACH_TASKS[name]()
     elif name in GYM_IDS:
         env = LocomotionTask(name)
     else:
@@ -70,7 +69,7 @@ def make_expert(name: str, env, style: str = 'teleoperator'):
     check_expert_style(name, style)
     if name == 'push':
         return PushExpert(env.unwrapped, **EXPERT_STYLES[style])
-    if name in ('reach', 'reach_narrow'):
+    if name in REACH_TASKS:
         return ReachExpert(env.unwrapped)
     weights = EXPERT_DIR / f'{name}.safetensors'
     if name in GYM_IDS and weights.is_file():
@@ -94,10 +93,8 @@ def episode_outcome(name: str, episode: dict) -> str:
     """
     if name == 'push':
         return push.episode_outcome(episode['observations'])
-    if name == 'reach':
-        return reach.episode_outcome(episode['observations'])
-    if name == 'reach_narrow':
-        return reach.episode_outcome(episode['observations'], reach.NARROW_TARGET_RADIUS)
+    if name in REACH_TASKS:
+        return reach.episode_outcome(episode['observations'], REACH_TASKS[name].success_radius)
     if name in GYM_IDS:
         return 'fell' if episode['terminal'] else 'time limit'
     raise ValueError(f'unknown task {name!r}; known tasks: {", ".join(TASK_NAMES)}')
@@ -114,7 +111,7 @@ def episode_parameters(name: str, observation):
     observation = np.asarray(observation, dtype=np.float64)
     if name == 'push':
         return observation[push.OBS_GOAL_FROM_PUCK]
-    if name in ('reach', 'reach_narrow'):
+    if name in REACH_TASKS:
         return observation[reach.OBS_TARGET]
     if name in GYM_IDS:
         return None

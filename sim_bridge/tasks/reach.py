@@ -50,7 +50,7 @@ OBS_TARGET = slice(8, 10)
 OBS_TARGET_FROM_TIP = slice(10, 12)
 
 
-def episode_outcome(observations, radius: float = TARGET_RADIUS) -> str:
+def episode_outcome(observations, radius: float) -> str:
     """Return 'success' if the fingertip ends within ``radius`` of the target, else 'missed'."""
     last = np.asarray(observations)[-1]
     return 'success' if np.linalg.norm(last[OBS_TARGET_FROM_TIP]) < radius else 'missed'
