@@ -14,9 +14,13 @@ from pathlib import Path
 import subprocess
 import sys
 
+from csil_ros.bench import node_run, paired_evaluation
+from csil_ros.core.serialization import policy_from_bytes
 from csil_ros.experiment.config_files import write_changed
 from domains import domain_id
+import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = domain_id('experiment')
@@ -113,6 +117,24 @@ def test_all_processes_exit_cleanly(finished_run):
     for name, status in summary['exit_codes'].items():
         assert status == {'code': 0, 'killed': False}, (name, status)
     assert _leftovers(run_dir) == []
+
+
+def test_paired_eval_rebuilds_the_finished_run(finished_run):
+    """`bench paired-eval` takes a node-suite run: the learner from its parameters and bag."""
+    _, run_dir = finished_run
+    run = node_run.restored_node_run(run_dir)
+    assert (run.config.task, run.config.method, run.demos.num_episodes) == ('push', 'csil', 10)
+    assert run.success_task
+    published, _ = policy_from_bytes((run_dir / 'policy.safetensors').read_bytes())
+    obs = torch.as_tensor(np.asarray(run.demos.observation[:16], dtype=np.float32))
+    with torch.no_grad():  # the checkpoint's actor is the final published policy, not pi_BC
+        assert torch.equal(run.learner.nets.actor(obs).mode(), published(obs).mode())
+        assert not torch.equal(run.learner.nets.reference(obs).mode(), published(obs).mode())
+    report = paired_evaluation.measure(run_dir, 4)
+    assert report['updates'] == run.learner.counters['updates'] > 0
+    assert report['episodes'] == 4 and len(report['by_demo_distance']) == 4
+    with pytest.raises(ValueError, match='not a node-suite run'):
+        node_run.restored_node_run(run_dir / 'logs')
 
 
 def test_a_dying_node_is_named_and_the_rest_stop(tmp_path):

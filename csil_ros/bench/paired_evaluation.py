@@ -2,10 +2,14 @@ r"""
 `csil-ros bench paired-eval`: pi_BC against the finetuned actor on the same many episodes.
 
 A run's own evaluations are 20 episodes per point, so one success rate is +-0.11 and a
-difference of two is noisier still. From one reference-loop run folder of a coherent method
-(config.yaml and checkpoint.pt, as `bench reward-alignment` takes), this rolls out the frozen
-pi_BC and the run's actor, both deterministic (their modes), on the same --episodes env seeds
-(the run's evaluation seeds: the start states of its BC and last evaluations), and reports
+difference of two is noisier still. From one run folder of a coherent method, a reference-loop
+run's (config.yaml and checkpoint.pt, as `bench reward-alignment` takes) or a node-suite run's
+(`csil-ros experiment`, `bench sample-efficiency --transport ros`: config.yaml and
+learner/checkpoint.pt, bench/node_run.py), this rolls out the frozen pi_BC and the run's actor,
+both deterministic (their modes), on the same --episodes env seeds (a reference-loop run's
+evaluation seeds: the start states of its BC and last evaluations; a node-suite run, whose
+evaluations meet the bridge's next start states, gets the seeds a reference-loop run of its
+seed would evaluate on), and reports
 both scores, their paired difference with a bootstrap 95 % interval, and on tasks with
 success the discordant pairs (episodes only one of the two solves) with the two-sided
 exact sign-test p-value:
@@ -33,6 +37,7 @@ from math import comb
 from pathlib import Path
 import sys
 
+from csil_ros.bench.node_run import node_parameters, restored_node_run
 from csil_ros.bench.reward_alignment import restored_run
 from csil_ros.bench.sample_efficiency_plots import label_axes, plt
 from csil_ros.bench.sample_efficiency_runs import normaliser
@@ -115,7 +120,7 @@ def by_quartile(distances, scores: dict) -> list:
 
 def measure(run_dir: Path, episodes: int) -> dict:
     """Roll out pi_BC and the actor on the same seeds; return the paired report."""
-    experiment = restored_run(run_dir)
+    experiment = restored_node_run(run_dir) if node_parameters(run_dir) else restored_run(run_dir)
     config, learner = experiment.config, experiment.learner
     if learner.nets.reference is None:
         raise ValueError(f'{run_dir} is a {config.method} run without pi_BC (a coherent method '
@@ -219,7 +224,8 @@ def main(argv=None) -> int:
                                      epilog=__doc__.split('\n\n', 1)[1],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--run', required=True, nargs='+',
-                        help='reference-loop run folders (config.yaml, checkpoint.pt)')
+                        help='run folders: reference-loop (config.yaml, checkpoint.pt) or '
+                             'node-suite (config.yaml, learner/checkpoint.pt)')
     parser.add_argument('--episodes', type=int, default=200,
                         help="episodes per policy (at most 1000: the run's evaluation seeds)")
     parser.add_argument('--out', default='',
