@@ -15,6 +15,7 @@ from pathlib import Path
 from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.learning import Learner
+from csil_ros.experiment.config_files import check_parameters, flat_parameters
 from csil_ros.nodes import learner_parameters, replay_node
 from sim_bridge.tasks import make_task
 import yaml
@@ -51,23 +52,10 @@ def node_parameters(run_dir: Path) -> dict:
             for key, value in sections.items()}
 
 
-def dotted(values: dict, prefix: str = '') -> dict:
-    """Flatten nested parameter sections ({'finetune': {'beta': x}}) to dotted names."""
-    flat = {}
-    for name, value in values.items():
-        if isinstance(value, dict):
-            flat.update(dotted(value, f'{prefix}{name}.'))
-        else:
-            flat[f'{prefix}{name}'] = value
-    return flat
-
-
 def with_defaults(table: dict, given: dict) -> dict:
     """Return every parameter of a node's table: the run's value, else the declared default."""
-    unknown = sorted(set(given) - set(table))
-    if unknown:
-        raise ValueError(f'parameters this version does not declare: {unknown}')
-    return {name: given.get(name, spec[0]) for name, spec in table.items()}
+    values = flat_parameters(given)
+    return {name: values.get(name, spec[0]) for name, spec in table.items()}
 
 
 def restored_node_run(run_dir: Path) -> NodeRun:
@@ -77,7 +65,8 @@ def restored_node_run(run_dir: Path) -> NodeRun:
     if missing:
         raise ValueError(f'{run_dir} is not a node-suite run: its config.yaml has no '
                          f'{sorted(missing)} section')
-    learner_values = with_defaults(learner_parameters.PARAMETERS, dotted(params['learner']))
+    check_parameters({node: params[node] for node in ('learner', 'replay')})
+    learner_values = with_defaults(learner_parameters.PARAMETERS, params['learner'])
     learner_values['device'] = 'cpu'  # one batch of rollouts: a run trained on a GPU too
     config = learner_parameters.learner_config(learner_values)
     if config.policy.chunk != 1:
@@ -86,7 +75,7 @@ def restored_node_run(run_dir: Path) -> NodeRun:
     checkpoint = Path(run_dir) / 'learner' / 'checkpoint.pt'
     if not checkpoint.is_file():
         raise ValueError(f'{run_dir}: no learner checkpoint at {checkpoint}')
-    replay_values = with_defaults(replay_node.PARAMETERS, dotted(params['replay']))
+    replay_values = with_defaults(replay_node.PARAMETERS, params['replay'])
     demos, _, obs_dim, action_dim = replay_node.load_demonstrations(replay_values.get)
     if demos is None:
         raise ValueError(f'{run_dir}: the replay node had no demonstrations (bags or a set)')

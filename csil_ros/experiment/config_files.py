@@ -145,15 +145,20 @@ def render_section(table: dict, values: dict) -> list:
     return lines
 
 
-def flat_names(values: dict, prefix: str = '') -> list:
-    """Return the dotted parameter names of a nested ros__parameters dict."""
-    names = []
+def flat_parameters(values: dict, prefix: str = '') -> dict:
+    """Return {dotted name: value} of a nested ros__parameters dict."""
+    flat = {}
     for key, value in values.items():
         if isinstance(value, dict):
-            names += flat_names(value, f'{prefix}{key}.')
+            flat.update(flat_parameters(value, f'{prefix}{key}.'))
         else:
-            names.append(f'{prefix}{key}')
-    return names
+            flat[f'{prefix}{key}'] = value
+    return flat
+
+
+def flat_names(values: dict) -> list:
+    """Return the dotted parameter names of a nested ros__parameters dict."""
+    return list(flat_parameters(values))
 
 
 def check_parameters(sections: dict) -> None:
