@@ -180,19 +180,24 @@ def plot(path: Path, report: dict) -> None:
 
 def plot_runs(path: Path, reports: list, labels: list) -> None:
     """One row per run: the paired difference and its bootstrap 95 % interval."""
-    fig, ax = plt.subplots(figsize=(7.0, 0.9 + 0.42 * len(reports)), dpi=110)
+    # Wider with longer run labels, so that the axis keeps about 4.5 inches beside them.
+    width = 4.5 + 0.07 * max(len(label) for label in labels)
+    fig, ax = plt.subplots(figsize=(width, 1.2 + 0.42 * len(reports)), dpi=110)
     y = np.arange(len(reports))[::-1]
     differences = [r['difference'] for r in reports]
     intervals = np.array([r['difference_95'] for r in reports]).T
     ax.errorbar(differences, y, xerr=[differences - intervals[0], intervals[1] - differences],
-                fmt='o', capsize=3, label='difference, 95 % bootstrap interval')
+                fmt='o', capsize=3)
     ax.axvline(0.0, color='grey', linewidth=0.8)
     ax.set_yticks(y, labels)
     unit = 'success rate' if reports[0]['success_task'] else 'normalised return'
-    label_axes(ax, f'finetuned - pi_BC, {unit} ({reports[0]["episodes"]} paired episodes)', '',
-               f'median difference {np.median(differences):+.3f} over {len(reports)} runs')
+    # One series: the axis label says what the points and bars are, so no legend can hide one.
+    label_axes(ax, f'finetuned - pi_BC, {unit}, with its 95 % bootstrap interval\n'
+               f'({reports[0]["episodes"]} paired episodes per run)', '',
+               f'median difference {np.median(differences):+.3f} over {len(reports)} runs',
+               legend=False)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches='tight')  # long run labels must not push the axis label out
     plt.close(fig)
 
 

@@ -18,15 +18,16 @@ def seed_notes(cell: dict) -> list:
     return [f'{len(cell[key])} {word}' for key, word in counted if cell.get(key)]
 
 
-def label_axes(ax, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
-    """Label, grid and legend ``ax``; a variant's overrides go below the title."""
+def label_axes(ax, xlabel: str, ylabel: str, title: str, overrides=(), legend=True) -> None:
+    """Label, grid and (unless ``legend`` is false) legend ``ax``; overrides go below the title."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if overrides:
         title += '\n' + textwrap.fill('with ' + ', '.join(overrides), 90)
     ax.set_title(title, fontsize=10 if overrides else None)
     ax.grid(alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
+    if legend:
+        ax.legend(loc='best', fontsize=8)
 
 
 def save_figure(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, overrides=()) -> None:
