@@ -14,7 +14,8 @@ experiment:
     # ROS_DOMAIN_ID of every process (0 .. 232); 0 = 1 + the runner's pid modulo 99. Default: 0.
     # Read-only.
     domain_id: 0
-    # run folder; '' = runs/experiment/<task>-<method>-s<seed>. Default: ''. Read-only.
+    # run folder; '' = runs/experiment/<name>-<method>-s<seed>, name = the parameter file name
+    # without experiment_ and .yaml. Default: ''. Read-only.
     run_dir: ''
     # s, wall-clock limit of the whole run. Default: 3600.0. Read-only.
     timeout_s: 3600.0

@@ -40,3 +40,13 @@ def test_an_unknown_parameter_is_named():
     from csil_ros.experiment.config_files import render_section
     with pytest.raises(ValueError, match='no_such_parameter'):
         render_section(parameter_tables()['policy'], {'no_such_parameter': 1})
+
+
+def test_experiments_on_one_task_get_their_own_run_folders():
+    """The default run folder is named by the parameter file, so one run does not clear another."""
+    from csil_ros.experiment.runner import default_run_dir
+    folders = {name: default_run_dir(load_parameter_file(CONFIG_DIR / f'experiment_{name}.yaml'),
+                                     CONFIG_DIR / f'experiment_{name}.yaml')
+               for name in ('reach_narrow', 'reach_narrow_d5', 'push')}
+    assert str(folders['push']) == 'runs/experiment/push-csil-s0'
+    assert folders['reach_narrow'] != folders['reach_narrow_d5']

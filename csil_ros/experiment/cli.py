@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--config', default='experiment_push',
                         help='parameter file, or a name in config/ (default: experiment_push)')
     parser.add_argument('--run-dir', help='run folder (default: runs/experiment/'
-                        '<task>-<method>-s<seed>)')
+                        '<name>-<method>-s<seed>, config/experiment_<name>.yaml)')
     parser.add_argument('--robots', type=int, help='bridge + policy pairs')
     parser.add_argument('--env-steps', type=int,
                         help='collected environment steps per robot (policy.max_env_steps)')
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
         sections = _apply_overrides(load_parameter_file(path), args)
         check_parameters(sections)
         settings = settings_from(sections['experiment'])
-        run_dir = Path(args.run_dir or settings.run_dir or default_run_dir(sections))
+        run_dir = Path(args.run_dir or settings.run_dir or default_run_dir(sections, Path(path)))
         _clear_run_dir(run_dir)
         experiment = Experiment(sections, settings, run_dir, progress=not args.no_progress)
     except (OSError, ValueError, TypeError) as err:

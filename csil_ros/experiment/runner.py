@@ -66,7 +66,8 @@ class ExperimentSettings:
                            '... when more than one')
     domain_id: int = _setting(0, 'ROS_DOMAIN_ID of every process (0 .. 232); 0 = 1 + the '
                               "runner's pid modulo 99")
-    run_dir: str = _setting('', "run folder; '' = runs/experiment/<task>-<method>-s<seed>")
+    run_dir: str = _setting('', "run folder; '' = runs/experiment/<name>-<method>-s<seed>, "
+                            'name = the parameter file name without experiment_ and .yaml')
     timeout_s: float = _setting(3600.0, 's, wall-clock limit of the whole run')
     wall_budget_s: float = _setting(0.0, 's: end the run after this long even before '
                                     'max_env_steps (a soak): the bridges are stopped first, the '
@@ -107,12 +108,17 @@ def load_parameter_file(path: Path) -> dict:
     return {name: _section(raw, name) for name in ['experiment', *NODE_MODULES]}
 
 
-def default_run_dir(sections: dict) -> Path:
-    """Return runs/experiment/<task>-<method>-s<seed> for a parameter file's sections."""
-    task = sections['sim_bridge'].get('task', 'push')
+def default_run_dir(sections: dict, parameter_file: Path) -> Path:
+    """
+    Return runs/experiment/<name>-<method>-s<seed> for a parameter file and its sections.
+
+    The name is the file's (config/experiment_push.yaml: push), not the task's, so that two
+    experiments on one task (reach_narrow, reach_narrow_d5) do not clear each other's folder.
+    """
+    name = parameter_file.stem.removeprefix('experiment_')
     method = sections['learner'].get('method', 'csil')
     seed = sections['learner'].get('seed', 0)
-    return Path('runs') / 'experiment' / f'{task}-{method}-s{seed}'
+    return Path('runs') / 'experiment' / f'{name}-{method}-s{seed}'
 
 
 def resolved_parameters(sections: dict, run_dir: Path) -> dict:
