@@ -53,25 +53,29 @@ EXPERIMENTS = {
                    'pace_to_learner': True, 'eval_every_steps': 2000, 'eval_episodes': 50,
                    'max_env_steps': 12000, **LOCKSTEP_POLICY},
     }),
-    'reach_narrow_d5': (
-        'CSIL finetuning on reach_narrow from 5 bundled demonstrations, the reward in the '
-        'actor objective, no reward refinement.', {
-            'sim_bridge': {'task': 'reach_narrow', 'mode': 'lockstep'},
-            'replay': {'bags': ['sim_bridge/bags/reach_narrow_demos_mcap'],
-                       'contract': 'reach_narrow', 'demo_episodes': 5},
-            # The one configuration measured here to lift every weak BC seed of an arm task
-            # (README, "The reward in the actor's objective"): the actor climbs the reward
-            # model's log ratio exactly (reward_in_q), beta 0.2 anchors it to pi_BC (below
-            # 1/3, the bound for a 3-d action), and the reward stays pi_BC's, as refinement
-            # took the lift back.
-            'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
-                        'min_online_transitions': 2000, 'finetune.reward_in_q': True,
-                        'finetune.beta': 0.2, 'finetune.refine_reward': False},
-            'policy': {'contract': 'reach_narrow', 'trigger': 'observation',
-                       'pace_to_learner': True, 'eval_every_steps': 2000, 'eval_episodes': 50,
-                       'max_env_steps': 12000, **LOCKSTEP_POLICY},
-        }),
 }
+
+
+def _variant(base: str, title: str, changes: dict) -> tuple:
+    """Return the EXPERIMENTS entry of `base` with `changes` ({section: {parameter: value}})."""
+    sections = EXPERIMENTS[base][1]
+    if set(changes) - set(sections):
+        raise ValueError(f'{base} has no sections {sorted(set(changes) - set(sections))}')
+    return (title, {name: {**values, **changes.get(name, {})}
+                    for name, values in sections.items()})
+
+
+EXPERIMENTS['reach_narrow_d5'] = _variant(
+    'reach_narrow', 'CSIL finetuning on reach_narrow from 5 bundled demonstrations, the reward '
+    'in the actor objective, no reward refinement.', {
+        'replay': {'demo_episodes': 5},
+        # The one configuration measured here to lift every weak BC seed of an arm task
+        # (README, "The reward in the actor's objective"): the actor climbs the reward model's
+        # log ratio exactly (reward_in_q), beta 0.2 anchors it to pi_BC (below 1/3, the bound
+        # for a 3-d action), and the reward stays pi_BC's, as refinement took the lift back.
+        'learner': {'finetune.reward_in_q': True, 'finetune.beta': 0.2,
+                    'finetune.refine_reward': False},
+    })
 
 
 def _locomotion(task: str, title: str) -> tuple:
