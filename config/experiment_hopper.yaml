@@ -34,8 +34,8 @@ experiment:
 
 sim_bridge:
   ros__parameters:
-    # task name, one of push, reach, reach_narrow, hopper, halfcheetah, walker2d, ant. Default:
-    # push. Read-only.
+    # task name, one of push, reach, reach_narrow, reach_mid, hopper, halfcheetah, walker2d, ant.
+    # Default: push. Read-only.
     task: hopper
     # 'realtime' (timer at the control rate, zero-order hold) or 'lockstep' (one control step per
     # received command). Default: realtime. Read-only.

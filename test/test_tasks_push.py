@@ -20,8 +20,8 @@ def _rollout(env, seed, actions):
 
 def test_registry_names_and_default():
     assert DEFAULT_TASK == 'push'
-    assert set(TASK_NAMES) == {'push', 'reach', 'reach_narrow', 'hopper', 'halfcheetah',
-                               'walker2d', 'ant'}
+    assert set(TASK_NAMES) == {'push', 'reach', 'reach_narrow', 'reach_mid', 'hopper',
+                               'halfcheetah', 'walker2d', 'ant'}
     assert isinstance(make_task('push').unwrapped, push.PushTask)
 
 

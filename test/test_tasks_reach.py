@@ -86,8 +86,13 @@ def test_a_random_policy_rarely_succeeds():
     assert _random_policy_successes('reach') <= 2
 
 
-def test_reach_narrow_draws_targets_in_its_patch_and_scores_at_two_centimetres():
-    env = make_task('reach_narrow', seed=0)
+PATCHES = {'reach_narrow': (reach.NARROW_RADIUS_RANGE, reach.NARROW_HEADING_RANGE),
+           'reach_mid': (reach.MID_RADIUS_RANGE, reach.MID_HEADING_RANGE)}
+
+
+@pytest.mark.parametrize('name', sorted(PATCHES))
+def test_patch_tasks_draw_targets_in_their_patch_and_score_at_two_centimetres(name):
+    env = make_task(name, seed=0)
     radii, headings = [], []
     for seed in range(50):
         obs, _ = env.reset(seed=seed)
@@ -95,22 +100,35 @@ def test_reach_narrow_draws_targets_in_its_patch_and_scores_at_two_centimetres()
         radii.append(np.linalg.norm(target))
         headings.append(np.arctan2(target[1], target[0]))
         assert np.linalg.norm(target - tip) >= reach.NARROW_MIN_START_DISTANCE - 1e-6
-    low, high = reach.NARROW_RADIUS_RANGE
+    (low, high), (_, max_heading) = PATCHES[name]
     assert low - 1e-6 <= min(radii) and max(radii) <= high + 1e-6
-    assert max(np.abs(headings)) <= reach.NARROW_HEADING_RANGE[1] + 1e-6
-    # 3 cm from the target is a success of 'reach' (4 cm) and a miss of 'reach_narrow' (2 cm).
+    assert max(np.abs(headings)) <= max_heading + 1e-6
+    # The draws spread over the patch, not a corner of it.
+    assert max(radii) - min(radii) > 0.7 * (high - low)
+    assert max(headings) - min(headings) > 1.4 * max_heading
+    # 3 cm from the target is a success of 'reach' (4 cm) and a miss here (2 cm).
     offset = np.zeros((1, reach.OBS_DIM))
     offset[0, reach.OBS_TARGET_FROM_TIP] = (0.03, 0.0)
     episode = {'observations': offset, 'terminal': False}
     assert episode_outcome('reach', episode) == 'success'
-    assert episode_outcome('reach_narrow', episode) == 'missed'
+    assert episode_outcome(name, episode) == 'missed'
 
 
-def test_reach_narrow_expert_succeeds_and_a_random_policy_does_not():
-    env = make_task('reach_narrow')
+def test_reach_mid_patch_holds_reach_narrow_s_and_is_twice_its_area():
+    def area(radii, headings):
+        return (radii[1] ** 2 - radii[0] ** 2) * (headings[1] - headings[0]) / 2
+    narrow, mid = (area(*PATCHES[name]) for name in ('reach_narrow', 'reach_mid'))
+    assert 2.0 < mid / narrow < 2.5
+    assert reach.MID_RADIUS_RANGE[0] < reach.NARROW_RADIUS_RANGE[0]
+    assert reach.NARROW_RADIUS_RANGE[1] < reach.MID_RADIUS_RANGE[1]
+
+
+@pytest.mark.parametrize('name', sorted(PATCHES))
+def test_patch_task_expert_succeeds_and_a_random_policy_does_not(name):
+    env = make_task(name)
     expert_successes = 0
     for seed in range(20):
         _, info = _expert_episode(env, seed)
         expert_successes += info['success']
     assert expert_successes >= 19
-    assert _random_policy_successes('reach_narrow') <= 1
+    assert _random_policy_successes(name) <= 1

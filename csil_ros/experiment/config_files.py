@@ -78,6 +78,18 @@ EXPERIMENTS['reach_narrow_d5'] = _variant(
     })
 
 
+EXPERIMENTS['reach_mid'] = _variant(
+    'reach_narrow_d5', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward '
+    'in the actor objective, no reward refinement.', {
+        # reach_narrow_d5's learner on a patch 2.2 times as large, where 10 demonstrations
+        # cover the targets about as densely as 5 cover reach_narrow's (sim_bridge/tasks).
+        'sim_bridge': {'task': 'reach_mid'},
+        'replay': {'bags': ['sim_bridge/bags/reach_mid_demos_mcap'], 'contract': 'reach_mid',
+                   'demo_episodes': 10},
+        'policy': {'contract': 'reach_mid'},
+    })
+
+
 def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).

@@ -13,15 +13,16 @@ from sim_bridge.tasks import push, reach
 from sim_bridge.tasks.locomotion import GYM_IDS, LocomotionTask
 from sim_bridge.tasks.push import PushTask
 from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
-from sim_bridge.tasks.reach import ReachNarrowTask, ReachTask
+from sim_bridge.tasks.reach import ReachMidTask, ReachNarrowTask, ReachTask
 from sim_bridge.tasks.reach_expert import ReachExpert
 
 DEFAULT_TASK = 'push'
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
-TASK_NAMES = ('push', 'reach', 'reach_narrow') + tuple(GYM_IDS)
+TASK_NAMES = ('push', 'reach', 'reach_narrow', 'reach_mid') + tuple(GYM_IDS)
 # Scored by success rate; the others by normalised return.
-SUCCESS_TASKS = ('push', 'reach', 'reach_narrow')
-REACH_TASKS = {'reach': ReachTask, 'reach_narrow': ReachNarrowTask}  # one arm, one expert
+SUCCESS_TASKS = ('push', 'reach', 'reach_narrow', 'reach_mid')
+# One arm, one expert.
+REACH_TASKS = {'reach': ReachTask, 'reach_narrow': ReachNarrowTask, 'reach_mid': ReachMidTask}
 
 
 def make_task(name: str, seed: int | None = None):

@@ -21,6 +21,10 @@ is at least MIN_START_DISTANCE from the fingertip.
 Task 'reach_narrow' (``ReachNarrowTask``) is the same arm with the targets in a small patch
 (NARROW_RADIUS_RANGE x NARROW_HEADING_RANGE) and a 2 cm tolerance: ten demonstrations cover
 its targets, so BC fails there from its own drift, not from interpolating between them.
+
+Task 'reach_mid' (``ReachMidTask``) widens that patch to MID_RADIUS_RANGE x MID_HEADING_RANGE,
+2.2 times its area, with the same 2 cm tolerance: ten demonstrations cover it about as densely
+as five cover reach_narrow's.
 """
 
 import gymnasium
@@ -41,6 +45,10 @@ NARROW_RADIUS_RANGE = (0.33, 0.40)  # m from the base
 NARROW_HEADING_RANGE = (-np.deg2rad(20.0), np.deg2rad(20.0))
 NARROW_TARGET_RADIUS = 0.02  # m
 NARROW_MIN_START_DISTANCE = 0.10  # m: the patch lies where the reset fingertip often is
+# reach_mid: an 11 cm x 56 deg patch, 2.2 times reach_narrow's area, so that 10 demonstrations
+# leave BC as short of the patch as 5 do on reach_narrow (README, "`reach_mid`").
+MID_RADIUS_RANGE = (0.31, 0.42)  # m from the base
+MID_HEADING_RANGE = (-np.deg2rad(28.0), np.deg2rad(28.0))
 
 OBS_DIM = 12
 OBS_JOINT_POS = slice(0, 3)
@@ -105,3 +113,10 @@ class ReachNarrowTask(ReachTask):
     target_radius_range = NARROW_RADIUS_RANGE
     target_heading_range = NARROW_HEADING_RANGE
     min_start_distance = NARROW_MIN_START_DISTANCE
+
+
+class ReachMidTask(ReachNarrowTask):
+    """Reach_narrow with its patch of targets widened 2.2 times (module docstring)."""
+
+    target_radius_range = MID_RADIUS_RANGE
+    target_heading_range = MID_HEADING_RANGE
