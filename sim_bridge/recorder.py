@@ -28,7 +28,6 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderError,
                              StoragePlugin, Writer, WriterError)
@@ -36,7 +35,8 @@ from rosbags.typesys import get_typestore, Stores
 from sim_bridge.messages import (COMMAND, command_message, EVENT, event_message, QOS,
                                  recorded_qos, StateMessages)
 from sim_bridge.runner import TaskRunner
-from sim_bridge.tasks import DEFAULT_TASK, EXPERT_STYLES, make_expert, TASK_NAMES
+from sim_bridge.tasks import (DEFAULT_TASK, expert_generator, EXPERT_STYLES, make_expert,
+                              TASK_NAMES)
 from tqdm import tqdm
 
 LATENCY_NS = 1_000_000  # a command follows the observation it answers by 1 ms
@@ -83,8 +83,7 @@ def record(path, task, episodes, seed, storage='mcap', compression='zstd', start
     """
     runner = TaskRunner(task, seed)
     expert = make_expert(task, runner.env, expert_style)
-    # An independent stream for the expert: default_rng(seed) would repeat the env's draws.
-    expert_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    expert_rng = expert_generator(seed)
     bounds = runner.env.action_bounds
     states = StateMessages(runner.env)
     period_ns = int(round(1e9 / runner.env.control_rate_hz))

@@ -228,7 +228,7 @@ def test_markov_style_records_its_own_demonstrator(tmp_path):
     # stream, gives its commands again (physical units: the command topic's).
     env = make_task('push')
     expert = tasks.make_expert('push', env, 'markov')
-    expert.reset(np.random.default_rng(np.random.SeedSequence(0).spawn(1)[0]))
+    expert.reset(tasks.expert_generator(0))
     observation, _ = env.reset(seed=0)
     for command in commands['markov'][:100]:
         action = expert.act(observation)

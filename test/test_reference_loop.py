@@ -9,8 +9,10 @@ from csil_ros.core.policies import build_policy
 from csil_ros.core.serialization import policy_from_bytes
 from csil_ros.reference.loop import load_config, main, ReferenceRun
 from csil_ros.reference.results import PretrainLog
+from csil_ros.reference.rollouts import collect_demonstrations
 import numpy as np
 import pytest
+from sim_bridge.tasks import expert_generator, make_expert, make_task, reach
 import torch
 
 TINY = [
@@ -124,3 +126,23 @@ def test_online_transitions_carry_the_task_reward_that_sac_learns_from(tmp_path)
     stored = run.learner.online_replay.sample(32, torch.Generator().manual_seed(0)).reward
     # Push's shaped reward is negative distance terms, never exactly 0 (0.0 was stored before).
     assert stored.abs().min() > 0
+
+
+def test_demonstrations_draw_the_expert_from_its_own_stream_not_the_tasks():
+    # An expert reset with default_rng(seed) would take its per-episode speed from the number
+    # that set the start shoulder angle (README, "`reach_mid`"): here it must not.
+    env = make_task('reach_mid')
+    expert = make_expert('reach_mid', env)
+    speeds, shoulders = [], []
+    for seed in range(40):
+        demos, _ = collect_demonstrations(env, expert, 1, seed, 'reach_mid')
+        speeds.append(expert._speed)
+        shoulders.append(demos.observation[0, reach.OBS_JOINT_POS][0])
+        expert.reset(expert_generator(seed))
+        assert expert._speed == speeds[-1]
+    assert abs(np.corrcoef(speeds, shoulders)[0, 1]) < 0.4
+    correlated = []
+    for seed in range(40):
+        expert.reset(np.random.default_rng(seed))
+        correlated.append(expert._speed)
+    assert np.corrcoef(correlated, shoulders)[0, 1] > 0.99

@@ -22,8 +22,8 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
-from sim_bridge.tasks import (check_expert_style, DEFAULT_TASK, EXPERT_STYLES, make_expert,
-                              make_task, TASK_NAMES)
+from sim_bridge.tasks import (check_expert_style, DEFAULT_TASK, expert_generator, EXPERT_STYLES,
+                              make_expert, make_task, TASK_NAMES)
 from std_msgs.msg import Float64MultiArray, String
 
 
@@ -33,8 +33,7 @@ def evaluate(task, episodes, seed, policy, expert_style='teleoperator'):
     env.action_space.seed(seed)
     expert = make_expert(task, env, expert_style) if policy == 'expert' else None
     name = type(expert).__name__ if expert else 'uniform random'
-    # The expert's own stream, as the recorder draws it: default_rng(seed) would repeat the env's.
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    rng = expert_generator(seed)  # the recorder's stream, not the env's
     returns, successes = [], []
     for episode in range(episodes):
         observation, info = env.reset(seed=seed if episode == 0 else None)

@@ -48,7 +48,7 @@ from csil_ros.core.checkpoint import load_checkpoint
 from csil_ros.reference.loop import EVAL_SEED_OFFSET, load_config, ReferenceRun
 from csil_ros.reference.rollouts import run_episode
 import numpy as np
-from sim_bridge.tasks import episode_outcome, make_expert
+from sim_bridge.tasks import episode_outcome, expert_generator, make_expert
 import torch
 from tqdm import tqdm
 
@@ -124,7 +124,7 @@ def behaviours(learner, finetuned: bool, expert, noise_stds, seed: int) -> dict:
     if finetuned:
         acts['finetuned actor mode'] = (lambda obs: mode(learner.nets.actor, obs), reseeder(''))
     if expert is not None:
-        acts['expert'] = (expert.act, lambda s: expert.reset(np.random.default_rng(s)))
+        acts['expert'] = (expert.act, lambda s: expert.reset(expert_generator(s)))
     acts['random'] = (lambda obs: rngs['random'].uniform(-1.0, 1.0, dim), reseeder('random'))
     return acts
 

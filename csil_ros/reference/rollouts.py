@@ -9,6 +9,7 @@ chunk). A d-valued action is a chunk of one.
 from csil_ros.core.chunks import ActionQueue
 from csil_ros.core.data import transitions_from_episodes
 import numpy as np
+from sim_bridge.tasks import expert_generator
 
 
 def run_episode(env, act, seed):
@@ -35,7 +36,7 @@ def collect_demonstrations(env, expert, episodes: int, seed: int, task: str):
     """Roll out a scripted or trained expert; return (DemonstrationSet, per-episode stats)."""
     rollouts, stats = [], []
     for index in range(episodes):
-        expert.reset(np.random.default_rng(seed + index))
+        expert.reset(expert_generator(seed + index))
         episode, stat = run_episode(env, expert.act, seed + index)
         rollouts.append(episode)
         stats.append(stat)

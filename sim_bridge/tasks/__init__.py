@@ -60,6 +60,19 @@ def check_expert_style(name: str, style: str) -> str:
     return style
 
 
+def expert_generator(seed: int) -> np.random.Generator:
+    """
+    Return the expert's random stream for ``seed``, independent of the task's.
+
+    ``reset(seed=seed)`` seeds the task with the stream np.random.default_rng(seed) draws from,
+    so an expert reset with that would take its per-episode speed and posture from the same
+    numbers as the start joint angles. Demonstrations made that way gave reach_mid's BC a
+    median of 0.39 over 6 sets of 10, against 0.78 over 7 sets with this stream (README,
+    "`reach_mid`").
+    """
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+
+
 def make_expert(name: str, env, style: str = 'teleoperator'):
     """
     Return the task's expert (reset(rng), act(obs) -> [-1, 1]^d) for demonstrations.
