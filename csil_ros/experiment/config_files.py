@@ -81,8 +81,10 @@ EXPERIMENTS['reach_narrow_d5'] = _variant(
 EXPERIMENTS['reach_mid'] = _variant(
     'reach_narrow_d5', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward '
     'in the actor objective, no reward refinement.', {
-        # reach_narrow_d5's learner on a patch 2.2 times as large, where 10 demonstrations
-        # cover the targets about as densely as 5 cover reach_narrow's (sim_bridge/tasks).
+        # reach_narrow_d5's learner on a patch 2.2 times as large. The bag's first 10
+        # demonstrations are a strong set (BC 0.94-0.96; other sets of 10: 0.46-1.00,
+        # sim_bridge/tasks/README.md), so this run shows whether finetuning keeps a good BC;
+        # config/reference_reach_mid.yaml, a new demonstration set per seed, lifts weak ones.
         'sim_bridge': {'task': 'reach_mid'},
         'replay': {'bags': ['sim_bridge/bags/reach_mid_demos_mcap'], 'contract': 'reach_mid',
                    'demo_episodes': 10},
