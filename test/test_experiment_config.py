@@ -5,6 +5,8 @@ So every parameter is documented with its unit, range and default, and a table c
 not regenerated into the files fails here (regenerate: python -m csil_ros.experiment.config_files).
 """
 
+from csil_ros.experiment import cli as experiment_cli
+from csil_ros.experiment.cli import experiment_file
 from csil_ros.experiment.config_files import (CONFIG_DIR, EXPERIMENTS, flat_names,
                                               parameter_tables, render)
 from csil_ros.experiment.runner import load_parameter_file
@@ -50,3 +52,16 @@ def test_experiments_on_one_task_get_their_own_run_folders():
                for name in ('reach_narrow', 'reach_narrow_d5', 'push')}
     assert str(folders['push']) == 'runs/experiment/push-csil-s0'
     assert folders['reach_narrow'] != folders['reach_narrow_d5']
+
+
+@pytest.mark.parametrize('given, found', [
+    ('push', 'experiment_push.yaml'), ('reach_narrow_d5', 'experiment_reach_narrow_d5.yaml'),
+    ('experiment_reach_mid', 'experiment_reach_mid.yaml'),
+    ('experiment_hopper.yaml', 'experiment_hopper.yaml')])
+def test_experiment_names_resolve_to_their_parameter_files(given, found):
+    assert experiment_file(given) == CONFIG_DIR / found
+
+
+def test_an_unknown_experiment_name_is_a_clear_error(capsys):
+    assert experiment_cli.main(['--config', 'no_such_experiment']) == 2
+    assert "'no_such_experiment' is neither a file nor a name in" in capsys.readouterr().err

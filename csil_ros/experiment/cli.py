@@ -28,8 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='csil-ros experiment', description=__doc__.strip().splitlines()[0],
         epilog=__doc__.split('\n\n', 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--config', default='experiment_push',
-                        help='parameter file, or a name in config/ (default: experiment_push)')
+    parser.add_argument('--config', default='push',
+                        help="parameter file, a file name in config/, or an experiment's name "
+                        '(push: config/experiment_push.yaml; default: push)')
     parser.add_argument('--run-dir', help='run folder (default: runs/experiment/'
                         '<name>-<method>-s<seed>, config/experiment_<name>.yaml)')
     parser.add_argument('--robots', type=int, help='bridge + policy pairs')
@@ -73,11 +74,29 @@ def _clear_run_dir(run_dir: Path):
     shutil.rmtree(run_dir)
 
 
+def experiment_file(name_or_path: str) -> Path:
+    """
+    Resolve --config: a path, a file name in config/, or an experiment's name.
+
+    An experiment's name is its file's without the prefix: 'push' is
+    config/experiment_push.yaml, 'reach_narrow_d5' config/experiment_reach_narrow_d5.yaml.
+    """
+    try:
+        return config_file(name_or_path)
+    except FileNotFoundError as plain:
+        if Path(name_or_path).suffix or len(Path(name_or_path).parts) > 1:
+            raise
+        try:
+            return config_file(f'experiment_{name_or_path}')
+        except FileNotFoundError:
+            raise plain from None
+
+
 def main(argv=None) -> int:
     """Run the experiment, print BC's and the finetuned policy's evaluation; 0 on success."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        path = config_file(args.config)
+        path = experiment_file(args.config)
         sections = _apply_overrides(load_parameter_file(path), args)
         check_parameters(sections)
         settings = settings_from(sections['experiment'])
