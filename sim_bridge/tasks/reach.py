@@ -23,8 +23,8 @@ Task 'reach_narrow' (``ReachNarrowTask``) is the same arm with the targets in a 
 its targets, so BC fails there from its own drift, not from interpolating between them.
 
 Task 'reach_mid' (``ReachMidTask``) widens that patch to MID_RADIUS_RANGE x MID_HEADING_RANGE,
-2.2 times its area, with the same 2 cm tolerance: ten demonstrations cover it about as densely
-as five cover reach_narrow's.
+2.2 times its area, with the same 2 cm tolerance. It was to leave ten demonstrations as sparse
+as five are on reach_narrow; BC from ten still reaches 0.46-1.00, by demonstration set.
 """
 
 import gymnasium
@@ -45,8 +45,8 @@ NARROW_RADIUS_RANGE = (0.33, 0.40)  # m from the base
 NARROW_HEADING_RANGE = (-np.deg2rad(20.0), np.deg2rad(20.0))
 NARROW_TARGET_RADIUS = 0.02  # m
 NARROW_MIN_START_DISTANCE = 0.10  # m: the patch lies where the reset fingertip often is
-# reach_mid: an 11 cm x 56 deg patch, 2.2 times reach_narrow's area, so that 10 demonstrations
-# leave BC as short of the patch as 5 do on reach_narrow (README, "`reach_mid`").
+# reach_mid: an 11 cm x 56 deg patch, 2.2 times reach_narrow's area. BC from 10 bundled
+# demonstrations: 0.94-0.96; from other sets of 10, 0.46-1.00 (sim_bridge/tasks/README.md).
 MID_RADIUS_RANGE = (0.31, 0.42)  # m from the base
 MID_HEADING_RANGE = (-np.deg2rad(28.0), np.deg2rad(28.0))
 
