@@ -3,6 +3,7 @@
 import csv
 import json
 
+from csil_ros.bench.sample_efficiency import finished
 from csil_ros.core.config import POLICY_KINDS, PolicyConfig
 from csil_ros.core.data import DemonstrationSet
 from csil_ros.core.policies import build_policy
@@ -56,6 +57,8 @@ def test_run_folder_holds_metrics_curve_policy_and_demos(tmp_path, method, capsy
         phases = {row['phase'] for row in csv.DictReader(handle)}
     assert phases == ({'bc', 'critic_pretrain'} if method == 'csil' else {'bc'})
     assert 'BC:' in capsys.readouterr().out
+    # The harness's aggregation (`bench sample-efficiency --no-run`) takes the folder as it is.
+    assert finished(run_dir, summary['config']['learner']['policy']['kind'])
 
 
 def test_pretrain_log_keeps_the_bc_loss_of_every_policy_kind(tmp_path):
@@ -84,6 +87,22 @@ def test_rerun_resumes_instead_of_starting_over(tmp_path, capsys):
     second = json.loads((run_dir / 'metrics.json').read_text())
     assert second['env_steps'] == 450 and second['updates'] == first['updates'] + 150
     assert second['evaluations'][:2] == first['evaluations']
+
+
+def test_a_resumed_run_that_stops_early_is_not_finished(tmp_path, monkeypatch, capsys):
+    run_dir, config = tmp_path / 'run', _config(tmp_path)
+    assert main(['--config', config, '--run-dir', str(run_dir)] + TINY) == 0
+    assert finished(run_dir, 'hetstat')
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ReferenceRun, 'train', interrupted)
+    longer = [a if a != '300' else '450' for a in TINY]
+    with pytest.raises(KeyboardInterrupt):
+        main(['--config', config, '--run-dir', str(run_dir)] + longer)
+    # Its metrics.json is still the 300-step run's, which the harness must not take for 450.
+    assert not finished(run_dir, 'hetstat')
 
 
 def test_bad_config_is_a_clear_error(tmp_path, capsys):

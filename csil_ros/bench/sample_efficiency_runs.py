@@ -150,7 +150,6 @@ def run_reference(task, method, demos, seed, env_steps, run_dir: Path, overrides
     """Run one cell in the single-process reference loop, from the same parameter file."""
     config = reference_config(task, method, demos, seed, env_steps, run_dir, overrides)
     run(config, run_dir, resume=True, progress=False)
-    (run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
     return load_rows(run_dir)
 
 

@@ -335,6 +335,9 @@ class ReferenceRun:
                 self.config.learner.replay.min_online_transitions)
         (self.run_dir / 'policy.safetensors').write_bytes(
             self.learner.export_policy(self.learner.counters['updates']))
+        # The marker a node-suite run's summary.json carries: `bench sample-efficiency` takes
+        # a folder holding it as finished, so a `csil-ros reference` run aggregates as it is.
+        (self.run_dir / 'summary.json').write_text(json.dumps({'complete': True}))
         return summary
 
 
@@ -347,6 +350,7 @@ def run(config: ReferenceConfig, run_dir: Path, resume: bool = True,
         progress: bool = True) -> dict:
     """Run (or resume) one reference experiment and return its summary."""
     run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / 'summary.json').unlink(missing_ok=True)  # complete again only when it finishes
     (run_dir / 'config.yaml').write_text(yaml.safe_dump(_jsonable(config), sort_keys=False))
     torch.manual_seed(config.seed)
     experiment = ReferenceRun(config, run_dir, progress)
