@@ -1,5 +1,5 @@
 """
-The bundled bags of the reach patch tasks, their contracts and their experiment files.
+The bundled bags of the reach tasks, their contracts and their experiment files.
 
 Each bag imports through its contract (config/contracts/<task>.yaml) into the env's own
 observations (replaying the imported actions from the recorder's reset gives them again), and
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from sim_bridge.tasks import make_task, reach
 
-TASKS = ('reach_narrow', 'reach_mid')
+TASKS = ('reach', 'reach_narrow', 'reach_mid')
 # experiment file -> the task it runs
 EXPERIMENT_TASKS = {'reach_narrow': 'reach_narrow', 'reach_narrow_d5': 'reach_narrow',
-                    'reach_mid': 'reach_mid'}
+                    'reach_mid': 'reach_mid', 'reach': 'reach'}
 
 
 @pytest.mark.parametrize('task', TASKS)
@@ -44,7 +44,7 @@ def test_bundled_bag_imports_with_the_env_observations_and_succeeds(task, tmp_pa
             replayed.append(observation)
         imported = np.concatenate([data.observation[rows], data.next_observation[rows][-1:]])
         np.testing.assert_allclose(imported, np.array(replayed), atol=2e-5)
-        assert info['success']  # within 2 cm at the last step
+        assert info['success']  # within the task's tolerance at the last step
     size_kb = sum(f.stat().st_size for f in bag.iterdir()) / 1024
     assert size_kb < 600, f'the bundled bag grew to {size_kb:.0f} KB'
 

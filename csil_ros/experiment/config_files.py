@@ -92,6 +92,18 @@ EXPERIMENTS['reach_mid'] = _variant(
     })
 
 
+EXPERIMENTS['reach'] = _variant(
+    'reach_narrow_d5', 'CSIL finetuning on reach from 10 bundled demonstrations, the reward in '
+    'the actor objective, no reward refinement.', {
+        # reach_narrow_d5's learner on the whole half-annulus of targets with a 4 cm
+        # tolerance, where 10 demonstrations leave BC at about 0.4 (sim_bridge/tasks/README.md).
+        'sim_bridge': {'task': 'reach'},
+        'replay': {'bags': ['sim_bridge/bags/reach_demos_mcap'], 'contract': 'reach',
+                   'demo_episodes': 10},
+        'policy': {'contract': 'reach'},
+    })
+
+
 def _locomotion(task: str, title: str) -> tuple:
     """
     Return the EXPERIMENTS entry of a Gymnasium locomotion task (contract config/contracts).
