@@ -78,30 +78,28 @@ EXPERIMENTS['reach_narrow_d5'] = _variant(
     })
 
 
-EXPERIMENTS['reach_mid'] = _variant(
-    'reach_narrow_d5', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward '
-    'in the actor objective, no reward refinement.', {
-        # reach_narrow_d5's learner on a patch 2.2 times as large. The bag's first 10
-        # demonstrations are a strong set (BC 0.94-0.96; other sets of 10: 0.46-1.00,
-        # sim_bridge/tasks/README.md), so this run shows whether finetuning keeps a good BC;
-        # config/reference_reach_mid.yaml, a new demonstration set per seed, lifts weak ones.
-        'sim_bridge': {'task': 'reach_mid'},
-        'replay': {'bags': ['sim_bridge/bags/reach_mid_demos_mcap'], 'contract': 'reach_mid',
+def _reach_task_variant(task: str, title: str) -> tuple:
+    """Return reach_narrow_d5's experiment on another reach task, from its bag's first 10."""
+    return _variant('reach_narrow_d5', title, {
+        'sim_bridge': {'task': task},
+        'replay': {'bags': [f'sim_bridge/bags/{task}_demos_mcap'], 'contract': task,
                    'demo_episodes': 10},
-        'policy': {'contract': 'reach_mid'},
+        'policy': {'contract': task},
     })
 
 
-EXPERIMENTS['reach'] = _variant(
-    'reach_narrow_d5', 'CSIL finetuning on reach from 10 bundled demonstrations, the reward in '
-    'the actor objective, no reward refinement.', {
-        # reach_narrow_d5's learner on the whole half-annulus of targets with a 4 cm
-        # tolerance, where 10 demonstrations leave BC at about 0.4 (sim_bridge/tasks/README.md).
-        'sim_bridge': {'task': 'reach'},
-        'replay': {'bags': ['sim_bridge/bags/reach_demos_mcap'], 'contract': 'reach',
-                   'demo_episodes': 10},
-        'policy': {'contract': 'reach'},
-    })
+# reach_narrow_d5's learner on a patch 2.2 times as large. The bag's first 10 demonstrations
+# are a strong set (BC 0.94-0.96; other sets of 10: 0.46-1.00, sim_bridge/tasks/README.md), so
+# this run shows whether finetuning keeps a good BC; config/reference_reach_mid.yaml, a new
+# demonstration set per seed, lifts weak ones a little (README, "`reach_mid`").
+EXPERIMENTS['reach_mid'] = _reach_task_variant(
+    'reach_mid', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward in '
+    'the actor objective, no reward refinement.')
+# The same learner on the whole half-annulus of targets with a 4 cm tolerance, where the bag's
+# 10 demonstrations leave BC at 0.36 (README, "`reach`").
+EXPERIMENTS['reach'] = _reach_task_variant(
+    'reach', 'CSIL finetuning on reach from 10 bundled demonstrations, the reward in the actor '
+    'objective, no reward refinement.')
 
 
 def _locomotion(task: str, title: str) -> tuple:
