@@ -101,9 +101,15 @@ def test_time_limit_ends_the_episode_and_the_next_starts_one_tick_later(bridge):
     assert 0 < gap_s < (2.5 + skipped) / RATE_HZ
 
 
-def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
+def _send_bad_commands_while_holding(bridge, command):
+    """
+    Reset, send ``command``, then three bad ones; return (joint states after them, refused, ended).
+
+    refused: the refusals the newest /diagnostics status counts since before the bad commands;
+    ended: whether this episode reached its time limit (2 s at this rate) before the end.
+    """
     bridge.reset()
-    command = [0.5, -0.3, 0.2]
+    episode = bridge.events[-1]['episode']
     bridge.send(command)
     bridge.spin_for(0.2)
     before = bridge.fresh_diagnostics()
@@ -113,12 +119,27 @@ def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
     seen = len(bridge.joints)
     bridge.spin_for(0.3)
     held = bridge.joints[seen:]
-    expected = {'refused_non_finite': 2, 'refused_wrong_length': 1}
+    keys = ('refused_non_finite', 'refused_wrong_length')
 
     def refused():  # as the newest status counts them (one queued before them may come first)
-        return {key: int(bridge.diagnostics[-1][1][key]) - int(before[key]) for key in expected}
+        return {key: int(bridge.diagnostics[-1][1][key]) - int(before[key]) for key in keys}
 
-    bridge.spin_until(lambda: all(refused()[key] >= n for key, n in expected.items()), 5.0)
-    assert refused() == expected
+    bridge.spin_until(lambda: refused()['refused_non_finite'] >= 2
+                      and refused()['refused_wrong_length'] >= 1, 5.0)
+    ended = any(e['event'] == 'end' and e['episode'] == episode for e in bridge.events)
+    return held, refused(), ended
+
+
+def test_bad_commands_are_refused_and_the_last_good_one_is_held(bridge):
+    command = [0.5, -0.3, 0.2]
+    # A host loaded enough to stall this process for the rest of the 2 s episode shows the next
+    # episode's start (zero velocity) among the held states; such a try says nothing, so retry.
+    for _ in range(3):
+        held, refused, ended = _send_bad_commands_while_holding(bridge, command)
+        if not ended:
+            break
+    assert not ended, 'every try outlasted its episode'
+    assert refused == {'refused_non_finite': 2, 'refused_wrong_length': 1}
     velocities = np.array([msg.velocity for msg in held])
+    assert len(velocities) > 0
     np.testing.assert_allclose(velocities, np.tile(command, (len(velocities), 1)), atol=0.1)
