@@ -35,7 +35,7 @@ experiment:
 sim_bridge:
   ros__parameters:
     # task name, one of push, reach, reach_narrow, reach_mid, hopper, halfcheetah, walker2d, ant.
-    # Default: push. Read-only.
+    # Default: reach. Read-only.
     task: halfcheetah
     # 'realtime' (timer at the control rate, zero-order hold) or 'lockstep' (one control step per
     # received command). Default: realtime. Read-only.
@@ -279,8 +279,8 @@ learner:
 
 policy:
   ros__parameters:
-    # interface contract: a name in config/contracts ('push') or a path to a .yaml file. Default:
-    # push. Read-only.
+    # interface contract: a name in config/contracts ('reach') or a path to a .yaml file. Default:
+    # reach. Read-only.
     contract: halfcheetah
     # robot number: the 'robot' column of its transitions and its episode reports. Range 0 ..
     # 1000000. Default: 0. Read-only.

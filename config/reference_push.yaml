@@ -1,4 +1,4 @@
-# Single-process reference loop on the default 'push' task (csil-ros reference --config ...).
+# Single-process reference loop on the 'push' task (csil-ros reference --config ...).
 # Every key of the loop and of the learner is listed with its unit; omitted keys take the
 # defaults of csil_ros/core/config.py (the authors' constants).
 task: push
@@ -15,8 +15,8 @@ learner:
   critic_pretrain:
     # SARSA steps (reference: 5000). After 3000 the critic was far below its fixed point and
     # the online phase unlearned BC within 6k updates; 20000 held BC's level for 8k updates in
-    # two runs, but the full 20k-step run still collapsed later (README, "What the main job
-    # measures today"): this experiment does not yet show CSIL improving BC.
+    # two runs, but the full 20k-step run still collapsed later (README, "Push, the main job
+    # until 2026-12-24"): this experiment does not yet show CSIL improving BC.
     steps: 20000
   replay:
     min_online_transitions: 2000  # BC-collected transitions before updates start (ref. 10000)

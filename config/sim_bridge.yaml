@@ -5,9 +5,9 @@
 # Read-only parameters are fixed when the node starts.
 sim_bridge:
   ros__parameters:
-    # Task to simulate: push (default), hopper, halfcheetah, walker2d or ant
-    # (sim_bridge/tasks/README.md). Read-only. Default: push.
-    task: push
+    # Task to simulate: reach (default), push, reach_narrow, reach_mid, hopper, halfcheetah,
+    # walker2d or ant (sim_bridge/tasks/README.md). Read-only. Default: reach.
+    task: reach
     # 'realtime': a timer steps at the control rate with a zero-order hold of the last command
     # and counts late or missing commands; 'lockstep': one control step per received command,
     # stamps in simulated time. Read-only. Default: realtime.

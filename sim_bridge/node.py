@@ -45,14 +45,14 @@ from rclpy.utilities import remove_ros_args
 from sim_bridge.messages import (COMMAND, command_values, diagnostics_message, DIAGNOSTICS_TOPIC,
                                  EVENT, event_message, QOS, StateMessages)
 from sim_bridge.runner import TaskRunner
-from sim_bridge.tasks import TASK_NAMES
+from sim_bridge.tasks import DEFAULT_TASK, TASK_NAMES
 from std_srvs.srv import Trigger
 
 MODES = ('realtime', 'lockstep')
 # name -> (default, description with unit, (low, high) or None, read-only). The same defaults
 # are in config/sim_bridge.yaml (a test keeps the two equal).
 PARAMETERS = {
-    'task': ('push', f'task name, one of {", ".join(TASK_NAMES)}', None, True),
+    'task': (DEFAULT_TASK, f'task name, one of {", ".join(TASK_NAMES)}', None, True),
     'mode': ('realtime', "'realtime' (timer at the control rate, zero-order hold) or "
              "'lockstep' (one control step per received command)", None, True),
     'seed': (0, 'seed of the first episode; later episodes continue its generator',

@@ -37,7 +37,10 @@ class BridgeProcess(NodeProcess):
     config = REPO / 'config' / 'sim_bridge.yaml'  # the defaults, as a user would pass them
 
     def __init__(self, *parameters, ros_env=ROS_ENV):
-        """Start the node process on the test domain (or the domain of ``ros_env``)."""
+        """Start the node on the test domain (or ``ros_env``'s); push unless ``task:=`` says."""
+        if not any(parameter.startswith('task:=') for parameter in parameters):
+            # The clients here check push's puck and 16-d observation; the default is reach.
+            parameters = ('task:=push', *parameters)
         super().__init__('sim_bridge.node', ['--params-file', str(self.config),
                                              *ros_parameters(*parameters)], ros_env)
 

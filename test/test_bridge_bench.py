@@ -8,7 +8,8 @@ from sim_bridge import tasks
 
 
 def test_push_report_has_expert_random_and_bridge_rates(capsys):
-    assert main(['expert', '--episodes', '3', '--raw-steps', '300', '--bridge-steps', '100',
+    assert main(['expert', '--task', 'push', '--episodes', '3', '--raw-steps', '300',
+                 '--bridge-steps', '100',
                  '--domain-id', str(DOMAIN_ID), '--json']) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report['task'] == 'push' and report['episodes'] == 3

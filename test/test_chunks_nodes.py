@@ -151,7 +151,7 @@ def test_policy_node_executes_chunks_open_loop_and_swaps_at_chunk_boundaries():
     bridge = BridgeProcess('mode:=lockstep', 'seed:=5', ros_env={
         **bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID': str(DOMAIN_ID)})
     policy_node = NodeProcess('csil_ros.nodes.policy_node', ros_parameters(
-        'robot_id:=0', 'eval_every_steps:=1000000', 'eval_episodes:=2',
+        'contract:=push', 'robot_id:=0', 'eval_every_steps:=1000000', 'eval_episodes:=2',
         'stale_observation_timeout_s:=5.0', 'diagnostics_period_s:=0.2'), ROS_ENV)
     client = _Client()
     try:

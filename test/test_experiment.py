@@ -1,7 +1,7 @@
 """
 The experiment runner end to end: every node as its own process over real DDS, a tiny budget.
 
-One short run of the default experiment's parameter file with budgets cut to seconds (32-wide
+One short run of push's experiment parameter file with budgets cut to seconds (32-wide
 networks, 64-row batches, BC and critic pretraining of a few hundred steps, 600 collected steps,
 two-episode evaluations); the checks are about plumbing, not learning: weights arrive and their
 version increases, every executed transition reaches the replay store exactly once, the run

@@ -92,8 +92,8 @@ def tiny_results(tmp_path_factory):
     results = tmp_path_factory.mktemp('paired_runs')
     with contextlib.redirect_stdout(io.StringIO()):
         assert sample_efficiency.main(
-            ['--methods', 'csil', 'sqil', '--transport', 'reference', '--seeds', '0',
-             '--env-steps', '220', '--results', str(results)] + TINY) == 0
+            ['--tasks', 'push', '--methods', 'csil', 'sqil', '--transport', 'reference',
+             '--seeds', '0', '--env-steps', '220', '--results', str(results)] + TINY) == 0
     return results
 
 

@@ -50,8 +50,8 @@ def weights(version, seed=None, nan=False, obs_dim=OBS_DIM, config=PolicyConfig(
 
 
 def policy_process(*parameters, namespace=''):
-    """Start a policy node with -p `parameters`, in `namespace`."""
-    arguments = ros_parameters(*parameters)
+    """Start a policy node for push with -p `parameters`, in `namespace`."""
+    arguments = ros_parameters('contract:=push', *parameters)
     if namespace:
         arguments += ['-r', f'__ns:={namespace}']
     return NodeProcess('csil_ros.nodes.policy_node', arguments, ROS_ENV)
@@ -112,7 +112,8 @@ def run():
     processes = {'bridge_0': BridgeProcess('mode:=lockstep', f'seed:={SEED}', ros_env={
         **bridge_fixtures.ROS_ENV, 'ROS_DOMAIN_ID': str(DOMAIN_ID)})}
     processes['bridge_2'] = NodeProcess(
-        'sim_bridge.node', ['-r', '__ns:=/robot_2', '-p', 'control_rate_hz:=50.0'], ROS_ENV)
+        'sim_bridge.node',
+        ['-r', '__ns:=/robot_2', *ros_parameters('task:=push', 'control_rate_hz:=50.0')], ROS_ENV)
     processes['policy_2'] = policy_process(  # stale only after 5 s: a stall would cut a row
         'robot_id:=2', 'trigger:=timer', 'control_rate_hz:=100.0', LOCKSTEP_STALE,
         namespace='/robot_2')
@@ -219,7 +220,8 @@ def test_a_late_policy_node_gets_the_latched_weights_at_once(run):
     assert client.spin_until(
         lambda: client.rows_subscription.get_publisher_count() > readers, 30.0)
     run['processes']['bridge_1'] = NodeProcess(
-        'sim_bridge.node', ['-r', '__ns:=/robot_1', '-p', 'mode:=lockstep', '-p', 'seed:=9'],
+        'sim_bridge.node',
+        ['-r', '__ns:=/robot_1', *ros_parameters('task:=push', 'mode:=lockstep', 'seed:=9')],
         ROS_ENV)
     assert client.spin_until(lambda: client.commands['/robot_1'], timeout=30.0)
     assert client.spin_until(lambda: client.episodes['/robot_1'], timeout=10.0)

@@ -62,7 +62,8 @@ def weights(version, value=None):
 
 def start_policy(namespace, robot, parameters):
     """Start a policy node process in `namespace`."""
-    arguments = ['-p', f'robot_id:={robot}', '-p', f'stale_observation_timeout_s:={STALE_S}',
+    arguments = ['-p', 'contract:=push', '-p', f'robot_id:={robot}',
+                 '-p', f'stale_observation_timeout_s:={STALE_S}',
                  '-p', 'diagnostics_period_s:=0.2', '-r', f'__ns:={namespace}',
                  *ros_parameters(*parameters)]
     return NodeProcess('csil_ros.nodes.policy_node', arguments, ROS_ENV)

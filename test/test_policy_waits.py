@@ -87,7 +87,7 @@ class Robot(RosClient):
 def robot():
     """Start a paced policy node (observation trigger) without weights; SIGINT it at the end."""
     process = NodeProcess('csil_ros.nodes.policy_node', ros_parameters(
-        f'stale_observation_timeout_s:={STALE_S}', 'pace_to_learner:=true',
+        'contract:=push', f'stale_observation_timeout_s:={STALE_S}', 'pace_to_learner:=true',
         'diagnostics_period_s:=0.2'), ROS_ENV)
     client = Robot()
     try:

@@ -34,8 +34,8 @@ TYPES = {'/joint_states': 'sensor_msgs/msg/JointState',
 
 
 def _record(path, *extra):
-    return recorder.main(['-o', str(path), '--episodes', str(EPISODES), '--start-time',
-                          '1700000000', '--quiet', *extra])
+    return recorder.main(['-o', str(path), '--task', 'push', '--episodes', str(EPISODES),
+                          '--start-time', '1700000000', '--quiet', *extra])
 
 
 @pytest.fixture(scope='module')

@@ -164,8 +164,8 @@ def test_kill_9_of_the_replay_node_mid_stream_loses_no_transition(tmp_path):
     replay_parameters = (f'store_dir:={tmp_path / "store"}', 'contract:=push',
                          'status_period_s:=0.2')
     processes = {
-        'bridge': node_process('sim_bridge.node', 'mode:=lockstep', 'seed:=3'),
-        'policy': node_process('csil_ros.nodes.policy_node', 'robot_id:=0',
+        'bridge': node_process('sim_bridge.node', 'task:=push', 'mode:=lockstep', 'seed:=3'),
+        'policy': node_process('csil_ros.nodes.policy_node', 'contract:=push', 'robot_id:=0',
                                f'max_env_steps:={COLLECT_STEPS}', 'seed:=2',
                                'stale_observation_timeout_s:=5.0', 'diagnostics_period_s:=0.3'),
         'replay': node_process('csil_ros.nodes.replay_node', *replay_parameters)}

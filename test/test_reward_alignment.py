@@ -30,8 +30,8 @@ def test_ranks_spearman_and_auc():
 def tiny_runs(tmp_path_factory):
     """Return the results folder of tiny CSIL (HetStat, flow matching) and SQIL runs on push."""
     results = tmp_path_factory.mktemp('alignment_runs')
-    common = ['--transport', 'reference', '--seeds', '0', '--env-steps', '220', '--results',
-              str(results)] + TINY
+    common = ['--tasks', 'push', '--transport', 'reference', '--seeds', '0', '--env-steps', '220',
+              '--results', str(results)] + TINY
     with contextlib.redirect_stdout(io.StringIO()):
         assert sample_efficiency.main(['--methods', 'csil', 'sqil'] + common) == 0
         assert sample_efficiency.main(['--methods', 'csil', '--policy-kinds', 'flow_matching']

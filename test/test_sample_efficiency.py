@@ -56,7 +56,7 @@ def test_override_parsing():
 
 
 def _tiny_args(results, *seeds):
-    return ['--transport', 'reference', '--methods', 'csil', '--seeds', *seeds,
+    return ['--tasks', 'push', '--transport', 'reference', '--methods', 'csil', '--seeds', *seeds,
             '--env-steps', '400', '--results', str(results), '--json'] + TINY
 
 
@@ -116,7 +116,7 @@ def test_reference_transport_applies_every_learner_override_it_reads_and_refuses
     assert (learner.replay.online_batch_size, learner.replay.min_online_transitions) == (64, 300)
     assert learner.replay.demo_batch_size == 256  # the experiment file's, kept beside them
     for ignored in ('learner.updates_per_transition=2', 'learner.seed=3'):
-        args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+        args = ['--tasks', 'push', '--transport', 'reference', '--methods', 'csil', '--seeds', '0',
                 '--results', str(tmp_path / 'results'), '--set', ignored]
         assert main(args) == 2
         err = capsys.readouterr().err
@@ -128,7 +128,7 @@ def test_reference_transport_applies_every_learner_override_it_reads_and_refuses
 def test_a_folder_keeps_the_overrides_of_its_runs_and_refuses_others(tmp_path, capsys):
     """Results made with --set are never mixed with, or read as, another setting's."""
     _finished_run(tmp_path / 'push' / 'd10' / 'csil' / 's0', 'hetstat', (0.5, 0.4))
-    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+    args = ['--tasks', 'push', '--transport', 'reference', '--methods', 'csil', '--seeds', '0',
             '--results', str(tmp_path), '--json']
     variant = ['--set', 'learner.finetune.beta=0.1', '--set', 'learner.critic.num_critics=2',
                '--set', f'experiment.domain_id={domain_id("sample_efficiency")}']
@@ -202,7 +202,7 @@ def test_kinds_are_resumed_apart_and_a_wrong_kind_is_refused(tmp_path, capsys):
     """Finished folders per kind are read, not rerun; a folder of another kind is an error."""
     _finished_run(tmp_path / 'push' / 'd10' / 'csil' / 's0', 'hetstat', (0.5, 0.4))
     _finished_run(tmp_path / 'push' / 'd10' / 'csil-flow' / 's0', 'flow', (0.3, 0.6))
-    args = ['--transport', 'reference', '--methods', 'csil', '--seeds', '0',
+    args = ['--tasks', 'push', '--transport', 'reference', '--methods', 'csil', '--seeds', '0',
             '--results', str(tmp_path), '--json']
     assert main(args + ['--policy-kinds', 'hetstat', 'flow']) == 0
     out = capsys.readouterr().out
@@ -223,8 +223,9 @@ def test_kinds_are_resumed_apart_and_a_wrong_kind_is_refused(tmp_path, capsys):
 
 def test_a_diverging_run_is_recorded_and_the_grid_goes_on(tmp_path, capsys):
     """A reward learning rate of 1000 makes the refined reward model blow up within updates."""
-    args = ['--transport', 'reference', '--methods', 'csil_mlp', 'csil_no_refine', '--seeds',
-            '0', '--env-steps', '400', '--results', str(tmp_path), '--json',
+    args = ['--tasks', 'push', '--transport', 'reference', '--methods', 'csil_mlp',
+            'csil_no_refine', '--seeds', '0', '--env-steps', '400', '--results', str(tmp_path),
+            '--json',
             '--set', 'learner.finetune.reward_learning_rate=1000'] + TINY
     assert main(args) == 0
     out = capsys.readouterr().out
@@ -249,8 +250,9 @@ def test_a_diverging_learner_node_is_recorded_as_in_the_reference_loop(tmp_path,
     the node's DOUBLE parameter needs (a reward learning rate of 1 diverges within 10 updates).
     """
     domain = domain_id('sample_efficiency')
-    args = ['--transport', 'ros', '--methods', 'csil_mlp', '--seeds', '0', '--env-steps', '400',
-            '--results', str(tmp_path), '--json', '--set', f'experiment.domain_id={domain}',
+    args = ['--tasks', 'push', '--transport', 'ros', '--methods', 'csil_mlp', '--seeds', '0',
+            '--env-steps', '400', '--results', str(tmp_path), '--json',
+            '--set', f'experiment.domain_id={domain}',
             '--set', 'learner.finetune.reward_learning_rate=1'] + TINY  # the node's maximum
     assert main(args) == 0
     out = capsys.readouterr().out

@@ -19,7 +19,7 @@ def _rollout(env, seed, actions):
 
 
 def test_registry_names_and_default():
-    assert DEFAULT_TASK == 'push'
+    assert DEFAULT_TASK == 'reach'  # the default experiment's (README, "`reach`")
     assert set(TASK_NAMES) == {'push', 'reach', 'reach_narrow', 'reach_mid', 'hopper',
                                'halfcheetah', 'walker2d', 'ant'}
     assert isinstance(make_task('push').unwrapped, push.PushTask)

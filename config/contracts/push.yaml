@@ -1,4 +1,4 @@
-# Interface contract of the default task 'push' (sim_bridge/tasks/push.py): the topics the MuJoCo
+# Interface contract of the task 'push' (sim_bridge/tasks/push.py): the topics the MuJoCo
 # bridge publishes, turned into the task's 16-d observation and 3-d action.
 # Format reference: config/contracts/README.md.
 format: csil_ros.contract/1

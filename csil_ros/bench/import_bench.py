@@ -1,7 +1,7 @@
 """
 `csil-ros bench import`: the rosbag importer's messages per second against plain rosbags.
 
-A bag of the default task's topics is generated in a temporary folder: joint states at a high
+A bag of push's topics is generated in a temporary folder: joint states at a high
 rate (500 Hz by default) plus 20 Hz commands, puck and goal poses and episode events, about
 108k messages. Timed on that same bag, in the same run, best of --repeats:
   - the importer: read, decode, vectorise through the push contract, split and align episodes,

@@ -2,7 +2,7 @@
 `csil-ros bench learner`: update steps per second of CSIL and SAC against the matmul roofline.
 
 CSIL at the default sizes (HetStat policy, or the class --policy names; 256 demo + 256 online
-transitions, the default task's observation and action sizes) and a plain SAC update with the
+transitions, push's observation and action sizes) and a plain SAC update with the
 same widths (MLP policy, 512 online transitions) for scale. The roofline is this machine's
 measured float32 GEMM rate; roofline_fraction = FLOPs per CSIL update x updates per second /
 that rate.

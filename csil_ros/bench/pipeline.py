@@ -42,7 +42,7 @@ def reference_rate(args, folder: Path) -> dict:
 
 
 def experiment_rate(args, folder: Path) -> dict:
-    """Run the node suite on the default experiment's file with the same settings."""
+    """Run the node suite on the push experiment's file with the same settings."""
     sections = load_parameter_file(CONFIG_DIR / 'experiment_push.yaml')
     sections['learner'].update({
         'torch_threads': 1, 'min_online_transitions': args.min_online,

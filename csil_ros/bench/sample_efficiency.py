@@ -46,7 +46,7 @@ learner.policy.kind=...`; either way one label is one (method, kind), and a fini
 whose final policy is of another kind is an error, never a result.
 
 BC is the deployed starting point: its level is each run's first evaluation (weights version
-1, before any update), so it needs no runs of its own. Scores are success rates (push) or
+1, before any update), so it needs no runs of its own. Scores are success rates (the arm tasks) or
 normalised returns (R - R_random) / (R_expert - R_random) with the recorded returns of
 sim_bridge/experts/<task>.json. Summaries per cell, over seeds: the final evaluation's median
 and quartiles, and the paper's "highest 25th percentile during learning" (the maximum over
@@ -70,6 +70,7 @@ from csil_ros.core.config import learner_config_from_dict, POLICY_KINDS
 from csil_ros.core.serialization import policy_info
 from csil_ros.core.stop_request import RunStopped
 import numpy as np
+from sim_bridge.tasks import DEFAULT_TASK
 
 METHODS = ('csil', 'sqil', 'csil_mlp', 'csil_no_refine')
 DIVERGED = 'diverged.json'  # a run folder's marker: its learner diverged (record_divergence)
@@ -294,7 +295,7 @@ def main(argv=None) -> int:
                                      description=__doc__.strip().splitlines()[0],
                                      epilog=__doc__.split('\n\n', 1)[1],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--tasks', nargs='+', default=['push'])
+    parser.add_argument('--tasks', nargs='+', default=[DEFAULT_TASK])
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
     parser.add_argument('--policy-kinds', nargs='+', choices=POLICY_KINDS,
                         help='policy classes (learner.policy.kind) per method (default: the '

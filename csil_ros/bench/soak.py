@@ -1,7 +1,7 @@
 """
 `csil-ros bench soak`: the whole node suite for a long time; memory, lost transitions, rates.
 
-The experiment runner runs the default push experiment (config/experiment_push.yaml) in
+The experiment runner runs the push experiment (config/experiment_push.yaml) in
 lockstep with K bridge + policy pairs feeding one replay node and one learner, with short
 pretraining (--pretrain-steps of BC and of critic pretraining) so that the time goes to the
 online phase, and a wall-clock budget of N minutes (experiment.wall_budget_s): then the bridges

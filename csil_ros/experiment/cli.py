@@ -1,6 +1,7 @@
 """
 Run one experiment of the ROS node suite from one parameter file.
 
+    csil-ros experiment                       # the default: config/experiment_reach.yaml
     csil-ros experiment --config push         # config/experiment_push.yaml
     ros2 run csil_ros experiment --config config/experiment_hopper.yaml --robots 2
 
@@ -16,7 +17,7 @@ from pathlib import Path
 import shutil
 import sys
 
-from csil_ros.experiment.config_files import check_parameters
+from csil_ros.experiment.config_files import check_parameters, DEFAULT_EXPERIMENT
 from csil_ros.experiment.runner import (default_run_dir, Experiment, ExperimentError,
                                         ExperimentInterrupted, ExperimentSettings,
                                         load_parameter_file)
@@ -28,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='csil-ros experiment', description=__doc__.strip().splitlines()[0],
         epilog=__doc__.split('\n\n', 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--config', default='push',
+    parser.add_argument('--config', default=DEFAULT_EXPERIMENT,
                         help="parameter file, a file name in config/, or an experiment's name "
-                        '(push: config/experiment_push.yaml; default: push)')
+                        f'(push: config/experiment_push.yaml; default: {DEFAULT_EXPERIMENT})')
     parser.add_argument('--run-dir', help='run folder (default: runs/experiment/'
                         '<name>-<method>-s<seed>, config/experiment_<name>.yaml)')
     parser.add_argument('--robots', type=int, help='bridge + policy pairs')

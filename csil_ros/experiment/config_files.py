@@ -24,16 +24,19 @@ LOCKSTEP_POLICY = {'stale_observation_timeout_s': 5.0}
 # Experiment name -> (title line, {section: {parameter: value}}): only what differs from the
 # node defaults. Demonstrations come from the bundled bags; the budget is sized for this
 # project's 2-core reference machine (README, "Two commands").
+# The main job's (README, "Two commands"): `csil-ros experiment` with no --config.
+DEFAULT_EXPERIMENT = 'reach'
 EXPERIMENTS = {
-    'push': ('Default experiment: CSIL finetuning on push from 10 bundled demonstrations.', {
+    'push': ('CSIL finetuning on push from 10 bundled demonstrations.', {
         'sim_bridge': {'task': 'push', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/push_demos_mcap'], 'contract': 'push',
                    'demo_episodes': 10},
-        # 8000 collected steps keep the main command within 15 minutes on a 2-core CPU (12.3 min
+        # 8000 collected steps kept push, the main command until reach, within 15 minutes on a
+        # 2-core CPU (12.3 min
         # measured for 10000 steps, plus 1 min of setup). BC 10k steps: 10 demonstrations fit
         # in fewer than the reference's 25k. Critic
         # pretraining 20k SARSA steps: after 5k the critic was far below its fixed point and
-        # the online phase unlearned BC (README, "What the main job measures today").
+        # the online phase unlearned BC (README, "Push, the main job until 2026-12-24").
         'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
                     'min_online_transitions': 2000},
         'policy': {'contract': 'push', 'trigger': 'observation', 'pace_to_learner': True,
@@ -96,10 +99,11 @@ EXPERIMENTS['reach_mid'] = _reach_task_variant(
     'reach_mid', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward in '
     'the actor objective, no reward refinement.')
 # The same learner on the whole half-annulus of targets with a 4 cm tolerance, where the bag's
-# 10 demonstrations leave BC at 0.36 (README, "`reach`").
+# 10 demonstrations leave BC at 0.28-0.36: the default experiment, the one arm task whose BC it
+# lifts from a bag through the node suite (README, "`reach`"); 12k steps take 23-33 min here.
 EXPERIMENTS['reach'] = _reach_task_variant(
-    'reach', 'CSIL finetuning on reach from 10 bundled demonstrations, the reward in the actor '
-    'objective, no reward refinement.')
+    'reach', 'Default experiment: CSIL finetuning on reach from 10 bundled demonstrations, the '
+    'reward in the actor objective, no reward refinement.')
 
 
 def _locomotion(task: str, title: str) -> tuple:

@@ -22,7 +22,7 @@ from csil_ros.nodes.messages import EPISODES_TOPIC
 from csil_ros.reference import results
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from sim_bridge.tasks import make_task
+from sim_bridge.tasks import DEFAULT_TASK, make_task
 from tqdm import tqdm
 import yaml
 
@@ -156,7 +156,7 @@ class Experiment:
         if self.budget <= 0 or self.eval_episodes <= 0:
             raise ValueError('policy.max_env_steps and policy.eval_episodes must be > 0 in an '
                              'experiment: they define its end and its measurements')
-        self.task = sections['sim_bridge'].get('task', 'push')
+        self.task = sections['sim_bridge'].get('task', DEFAULT_TASK)  # the bridge's default
         self.method = sections['learner'].get('method', 'csil')
         self.success_task = bool(getattr(make_task(self.task).unwrapped, 'has_success', False))
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@ TRIGGERS = ('observation', 'timer')
 SWAP_POINTS = ('tick', 'episode_end')
 # name -> (default, description with unit, (low, high) or None, read-only)
 PARAMETERS = {
-    'contract': ('push', "interface contract: a name in config/contracts ('push') or a path to "
+    'contract': ('reach', "interface contract: a name in config/contracts ('reach') or a path to "
                  'a .yaml file', None, True),
     'robot_id': (0, "robot number: the 'robot' column of its transitions and its episode "
                  'reports', (0, 1_000_000), True),

@@ -370,7 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='csil-ros reference', description=__doc__.split('\n\n')[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument('--config', default='', help='YAML run config (config/reference_*.yaml)')
+    parser.add_argument('--config', default='',
+                        help='YAML run config (config/reference_*.yaml; reference_reach.yaml '
+                        "is the default experiment's learner; none: the paper's constants)")
     parser.add_argument('--task', choices=TASK_NAMES)
     parser.add_argument('--method', choices=METHODS)
     parser.add_argument('--seed', type=int)

@@ -16,7 +16,7 @@ from sim_bridge.tasks.push_expert import EXPERT_STYLES, PushExpert
 from sim_bridge.tasks.reach import ReachMidTask, ReachNarrowTask, ReachTask
 from sim_bridge.tasks.reach_expert import ReachExpert
 
-DEFAULT_TASK = 'push'
+DEFAULT_TASK = 'reach'  # README, "`reach`": the one arm task whose BC CSIL lifts from its bag
 EXPERT_DIR = Path(__file__).resolve().parents[1] / 'experts'  # trained SAC expert weights
 TASK_NAMES = ('push', 'reach', 'reach_narrow', 'reach_mid') + tuple(GYM_IDS)
 # Scored by success rate; the others by normalised return.

@@ -1,5 +1,5 @@
 """
-The default task 'push': a planar 3-joint arm pushes a puck into a goal circle on a table.
+Task 'push': a planar 3-joint arm pushes a puck into a goal circle on a table.
 
 Model: ``assets/push_arm.xml``. Three revolute joints about the vertical axis (link lengths
 0.22, 0.20, 0.15 m, base at the origin of the table frame, x forward, y left); the fingertip
@@ -131,7 +131,7 @@ def episode_outcome(observations) -> str:
 
 
 class PushTask(gymnasium.Env):
-    """Planar arm pushing a puck to a goal; the project's default task (module docstring)."""
+    """Planar arm pushing a puck to a goal (module docstring); reach is this arm, no puck."""
 
     metadata = {'render_modes': []}
     has_success = True  # info['success']; evaluations report a success rate
