@@ -99,8 +99,9 @@ EXPERIMENTS['reach_mid'] = _reach_task_variant(
     'reach_mid', 'CSIL finetuning on reach_mid from 10 bundled demonstrations, the reward in '
     'the actor objective, no reward refinement.')
 # The same learner on the whole half-annulus of targets with a 4 cm tolerance, where the bag's
-# 10 demonstrations leave BC at 0.28-0.36: the default experiment, the one arm task whose BC it
-# lifts from a bag through the node suite (README, "`reach`"); 12k steps take 23-33 min here.
+# 10 demonstrations leave BC at 0.28-0.52 (median 0.36): the default experiment, the one arm
+# task whose BC it lifts from a bag through the node suite (README, "`reach`"); 12k steps take
+# 23-33 min here.
 EXPERIMENTS['reach'] = _reach_task_variant(
     'reach', 'Default experiment: CSIL finetuning on reach from 10 bundled demonstrations, the '
     'reward in the actor objective, no reward refinement.')
