@@ -9,13 +9,14 @@ import math
 import signal
 
 from bridge_fixtures import BridgeProcess, running_bridge, stamp_ns
+from csil_ros.nodes import policy_parameters
 import numpy as np
 import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from sim_bridge.messages import QOS, recorded_qos
 from sim_bridge.node import PARAMETERS
-from sim_bridge.tasks import make_task, push
+from sim_bridge.tasks import DEFAULT_TASK, make_task, push
 import yaml
 
 SEED = 3
@@ -195,6 +196,11 @@ def test_config_file_documents_every_parameter_with_its_default():
     config = yaml.safe_load(BridgeProcess.config.read_text())
     assert config == {'sim_bridge': {'ros__parameters': {
         name: default for name, (default, *_) in PARAMETERS.items()}}}
+
+
+def test_a_bridge_and_a_policy_node_started_without_a_task_agree_on_the_default():
+    assert PARAMETERS['task'][0] == DEFAULT_TASK
+    assert policy_parameters.PARAMETERS['contract'][0] == DEFAULT_TASK  # config/contracts/<task>
 
 
 def test_bad_parameters_fail_clearly():

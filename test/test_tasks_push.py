@@ -1,4 +1,4 @@
-"""Tests of the default 'push' task, its scripted expert and the task registry."""
+"""Tests of the 'push' task, its scripted expert and the task registry (and its default)."""
 
 import mujoco
 import numpy as np

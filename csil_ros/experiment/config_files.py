@@ -31,11 +31,10 @@ EXPERIMENTS = {
         'sim_bridge': {'task': 'push', 'mode': 'lockstep'},
         'replay': {'bags': ['sim_bridge/bags/push_demos_mcap'], 'contract': 'push',
                    'demo_episodes': 10},
-        # 8000 collected steps kept push, the main command until reach, within 15 minutes on a
-        # 2-core CPU (12.3 min
-        # measured for 10000 steps, plus 1 min of setup). BC 10k steps: 10 demonstrations fit
-        # in fewer than the reference's 25k. Critic
-        # pretraining 20k SARSA steps: after 5k the critic was far below its fixed point and
+        # 8000 collected steps kept push, the main command until reach, within 15 minutes on
+        # a 2-core CPU (12.3 min measured for 10000 steps, plus 1 min of setup). BC 10k steps:
+        # 10 demonstrations fit in fewer than the reference's 25k. Critic pretraining 20k SARSA
+        # steps: after 5k the critic was far below its fixed point and
         # the online phase unlearned BC (README, "Push, the main job until 2026-12-24").
         'learner': {'method': 'csil', 'bc.steps': 10000, 'critic_pretrain.steps': 20000,
                     'min_online_transitions': 2000},
